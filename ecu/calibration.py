@@ -55,6 +55,32 @@ class CalibrationTable:
         return self.slope * 1e3 * 1e6
 
 
+#: The packaged nominal table: the calibration sweep of the reference valve (valve 1 of the paper, Table 1
+#: parameters, 20 degC), as the paper's rig used one table measured on valve 1 for every channel. The points
+#: were measured on the emulated valve 1 by the offline sweep (``hil.experiments.calibrate(VALVE1,
+#: hil.paper.SWEEP_CURRENTS)``: fixed current, master ramp to 6 MPa, settled drop as the sensors read it);
+#: they are data here so that the ECU never needs the plant's parameters. The fitted line is 43.46 mA/MPa
+#: and 85.79 mA. ``tests/test_ecu.py`` checks they still match that sweep.
+NOMINAL_POINTS: tuple[tuple[float, float], ...] = (
+    (0.10, 326304.98302140104),
+    (0.12, 785595.8303719495),
+    (0.14, 1249333.3090348016),
+    (0.16, 1707457.8268608123),
+    (0.18, 2172519.5755046504),
+    (0.20, 2628104.896761613),
+    (0.22, 3089351.7759189405),
+    (0.24, 3544402.5294771562),
+    (0.26, 4000194.3882540897),
+    (0.28, 4472217.666247518),
+    (0.30, 4933185.112289591),
+)
+
+
+def nominal() -> CalibrationTable:
+    """The packaged nominal table (:data:`NOMINAL_POINTS` fitted with eq (21)'s straight line)."""
+    return CalibrationTable.fit([i for i, _ in NOMINAL_POINTS], [d for _, d in NOMINAL_POINTS])
+
+
 def nominal_table(valve: object) -> CalibrationTable:
     """Eq (21) evaluated from a valve's parameters (used where no sweep was run)."""
     A = valve.A_static  # type: ignore[attr-defined]

@@ -5,13 +5,12 @@ from __future__ import annotations
 from typing import Any
 
 from ecu.base import MODE_CURRENT, MODE_OFF, Command, Controller, Measurement, register
-from ecu.calibration import CalibrationTable
-from plant.params import VALVE1
+from ecu.calibration import CalibrationTable, nominal
 
 
 def default_table() -> CalibrationTable:
-    """Eq (21) for valve 1, used when no calibration sweep is handed in."""
-    return CalibrationTable.from_line(VALVE1.A_static / VALVE1.Ki, VALVE1.preload_force / VALVE1.Ki)
+    """The packaged nominal table (valve 1's sweep), used when no calibration table is handed in."""
+    return nominal()
 
 
 @register

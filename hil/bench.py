@@ -117,7 +117,7 @@ def ecu_node_step_us(table: Any, periods: int = 300) -> float:
     samples = []
     with hub.bus() as pbus, hub.bus() as ebus:
         plant = PlantNode(pbus, codec, sc)
-        ecu = EcuNode(ebus, codec, sc, "smc-lpd", table=table)
+        ecu = EcuNode(ebus, codec, sc.channels, "smc-lpd", table=table)
         clock = time.perf_counter_ns
         for k in range((periods + 20) * 10):
             t = k * 1e-3

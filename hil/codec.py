@@ -62,6 +62,8 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     "ValveCommandB": _channels(_COMMAND, (3, 4)),
     "EcuStatusA": ("ActiveController", "EcuFaults", "PressureRef1", "PressureRef2", "EcuState"),
     "EcuStatusB": ("PressureRef3", "PressureRef4"),
+    "BrakePressureDemand": (*_channels(("PressureDemand",), (1, 2, 3, 4)), "RigState"),
+    "BrakePressureDemandNext": _channels(("PressureDemandNext",), (1, 2, 3, 4)),
 }
 """Messages the project's code relies on, with the payload signals each must carry (E2E trailer aside)."""
 

@@ -413,7 +413,7 @@ def _node_child(
                 period, offset, margin = PLANT_PERIOD_S, 0, None
             else:
                 bus = StampingBus(raw, {COMMAND_ID}, {PRESSURES_ID}, answer_of=PRESSURES_ID)
-                node = EcuNode(bus, codec, sc, controller, table=table)  # type: ignore[arg-type]
+                node = EcuNode(bus, codec, sc.channels, controller, table=table)  # type: ignore[arg-type]
                 period, offset, margin = ECU_PERIOD_S, ecu_offset_ns, ecu_margin_s
             q.put(("ready", role, os.getpid(), None))
             while not go.wait(0.2):

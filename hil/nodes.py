@@ -37,18 +37,15 @@ from typing import Any
 import can
 
 from ecu import SAFE_COMMAND, Command, make_controller
-from ecu.calibration import CalibrationTable
+from ecu.calibration import CalibrationTable, nominal
 from hil import e2e, plausibility
 from hil.codec import Codec
 from hil.e2e_receiver import E2EConfig, E2EReceiver, SmState, Status
 from hil.errors import CodecError, ConfigError
-from hil.lockstep import build_plant
-from hil.scenarios import Scenario
-from plant.model import ValveCommand, ValveMode
 
 __all__ = [
     "EcuNode",
-    "PlantNode",
+    "PlantNode",  # hil.rig.PlantNode, imported on first use so the ECU's code never loads the plant
     "RecorderNode",
     "SOAK_IDS",
     "TABLE_FREE_CONTROLLERS",
@@ -69,7 +66,9 @@ FAULT_SENSOR_TIMEOUT = 1
 FAULT_SENSOR_INVALID = 2
 FAULT_IMPLAUSIBLE = 4
 FAULT_COMMAND_LIMITED = 8
+FAULT_DEMAND_LOST = 16
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
+DEMAND_PERIOD = 0.010  #: BrakePressureDemand cycle [s]: how far ahead BrakePressureDemandNext looks
 
 SOAK_IDS = {"plant": 0x7F0, "ecu": 0x7F1}
 """Test-only frame IDs of the soak sequence frames (not in the DBC; sent only when a node's ``soak`` is on)."""
@@ -92,12 +91,8 @@ def _frame_channels(n: int, a: str, b: str) -> list[tuple[str, range]]:
 
 
 def make_table() -> CalibrationTable:
-    """The calibration table `hil paper` uses (valve 1 swept at SWEEP_CURRENTS); about a second to build."""
-    from hil.experiments import calibrate
-    from hil.paper import SWEEP_CURRENTS
-    from plant.params import VALVE1
-
-    return calibrate(VALVE1, SWEEP_CURRENTS)
+    """The packaged nominal table (valve 1's calibration sweep, stored as data in :mod:`ecu.calibration`)."""
+    return nominal()
 
 
 class _Rx:
@@ -306,176 +301,17 @@ class _Node:
         return [list(e) for e in self.events]
 
 
-SensorHook = Callable[[float, list[float]], list[float]]
-"""``hook(t_s, [master, wheel1, ...] in MPa) -> readings``: a plant-side sensor fault (hil.faults)."""
-
-
-class PlantNode(_Node):
-    """The plant emulator on the bus. Call :meth:`step` once per plant tick (1 ms)."""
-
-    ROLE = "plant"
-    COMMANDS = ("ValveCommandA", "ValveCommandB")
-
-    def __init__(
-        self,
-        bus: can.BusABC,
-        codec: Codec,
-        sc: Scenario,
-        *,
-        command_timeout_s: float = 0.03,
-        substeps: int | None = None,
-        epoch: float = 0.0,
-        start_tick: int = 0,
-        e2e_config: E2EConfig | None = None,
-        limits: plausibility.Limits = plausibility.DEFAULT_LIMITS,
-    ) -> None:
-        plant = build_plant(sc) if substeps is None else build_plant(sc, substeps)
-        n = plant.n
-        if n > 4:
-            raise ConfigError(f"scenario {sc.name!r} has {n} channels; the DBC carries at most 4")
-        consumed = {name: (0.010, 0.005) for name in self.COMMANDS[: 1 if n <= 2 else 2]}
-        super().__init__(bus, codec, epoch, consumed, e2e_config)
-        self.plant = plant
-        self.n = n
-        self.limits = limits
-        self.tick_s = self.plant.config.tick
-        if start_tick > 0:
-            # A restarted emulator: the hydraulics start at rest at the current instant (valves open, wheels at
-            # the master pressure), so the master profile and the frames' time base go on where the run is.
-            self.plant.ticks = start_tick
-            pm0 = self.plant.master.value(start_tick * self.tick_s)
-            for s in self.plant.states:
-                s.pw = pm0
-        self.timeout_ticks = max(1, int(round(command_timeout_s / self.tick_s)))
-        self.commands: list[ValveCommand] = [ValveCommand() for _ in range(self.n)]
-        self._received: list[ValveCommand] = list(self.commands)
-        self._last_used_tick: list[int | None] = [None] * self.n
-        self._now_tick = self.plant.ticks
-        self.timed_out = [True] * self.n
-        self._had_timeout = [False] * self.n
-        self._slot10 = self._slot100 = -1  # last 10-ms / 100-ms slot whose frames were sent
-        self.ticks = 0
-        self.outputs = self.plant.outputs
-        self._dirty = False
-        self._wheel_names = [f"WheelPressure{ch + 1}" for ch in range(self.n)]
-        self.sensor_hook: SensorHook | None = None
-        self.stats.update(tx_suppressed_nonfinite=0, tx_on_change=0, timeouts=0)
-
-    def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
-        first = 1 if name == "ValveCommandA" else 3
-        new: list[tuple[int, ValveCommand]] = []
-        for ch in (first, first + 1):
-            if ch > self.n:
-                continue
-            mode = v[f"ValveMode{ch}"]
-            current = v[f"CoilCurrentCmd{ch}"] * MA
-            duty = v[f"PwmDuty{ch}"] / 100.0
-            problem = plausibility.command_problem(mode, current, duty, self.limits)
-            if problem is not None:
-                self.event(t_s, "IMPLAUSIBLE", name, problem)
-                return False  # the whole frame is suspect: keep the previous commands
-            new.append((ch - 1, ValveCommand(ValveMode(int(mode)), current, duty)))
-        for idx, cmd in new:
-            self._received[idx] = cmd
-            self._last_used_tick[idx] = self._now_tick
-        self._dirty = True
-        return True
-
-    MAX_CATCH_UP = 50  #: most missed ticks integrated in one call (50 ms of physics, about 10 ms of CPU)
-
-    def step(self, t_s: float) -> None:
-        """One plant tick at time ``t_s``: apply the newest valid commands, integrate, publish.
-
-        When the driving loop skipped deadlines (an overrun, ``t_s`` jumped), the physics first integrates
-        the missed ticks silently, commands held: the hydraulics do not pause when the emulator's CPU does,
-        and the plant's clock must stay on the ECU's. Frames go out for this tick only: the bus sees the gap.
-        """
-        self.t = t_s
-        # Commands are stamped with the tick they arrive at, not the physics' tick before a catch-up: a stall
-        # of this process must not look like the ECU's commands going missing.
-        self._now_tick = max(self.plant.ticks, int(round(t_s / self.tick_s)))
-        self.drain(t_s)
-        missed = int(round(t_s / self.tick_s)) - self.plant.ticks
-        if missed > 0:
-            catch_up = min(missed, self.MAX_CATCH_UP)
-            for _ in range(catch_up):
-                self.plant.step()
-            self.stats["ticks_caught_up"] = self.stats.get("ticks_caught_up", 0) + catch_up
-            self.stats["ticks_lagging"] = missed - catch_up
-        k = self.plant.ticks  # simulated time in ticks: the command timeout and the frame cadence follow it
-        changed = self._dirty
-        flags_changed = False
-        limit = self.timeout_ticks
-        timed_out = self.timed_out
-        for ch, last in enumerate(self._last_used_tick):
-            out = last is None or k - last > limit
-            if out != timed_out[ch]:
-                timed_out[ch] = out
-                changed = flags_changed = True
-                if last is not None:
-                    if out:
-                        self.stats["timeouts"] += 1
-                        self._had_timeout[ch] = True
-                    what = "TIMEOUT" if out else "RESUME" if self._had_timeout[ch] else "START"
-                    self.event(t_s, what, f"channel {ch + 1}",
-                               "de-energised" if out else "commands valid")
-        if changed:
-            self.commands = [
-                ValveCommand() if self.timed_out[ch] else self._received[ch] for ch in range(self.n)
-            ]
-            self.plant.apply(self.commands)
-            self._dirty = False
-        o = self.plant.step()
-        self.outputs = o
-        readings = [o.pm_meas / MPA, *(p / MPA for p in o.pw_meas)]
-        if self.sensor_hook is not None:
-            readings = self.sensor_hook(t_s, readings)
-        if plausibility.finite(*readings):
-            sig: dict[str, float] = {"MasterPressure": _clamp(readings[0], 0.0, _P_MAX_MASTER)}
-            for name, p in zip(self._wheel_names, readings[1:]):
-                sig[name] = _clamp(p, 0.0, _P_MAX_WHEEL)
-            self.send("PlantPressures", sig, t_s)
-        else:
-            # A sensor that reads NaN/inf has no CAN value: the frame is not sent, the ECU sees it missing.
-            self.stats["tx_suppressed_nonfinite"] += 1
-        self.send_soak(t_s)
-        # A slot's frames go out at its first tick, or at the first tick run in it after an overrun; a change
-        # of the Deenergised/CommandTimeout flags goes out at once, so the log shows when the plant reacted.
-        if k // 10 != self._slot10:
-            self._slot10 = k // 10
-            self._send_status(t_s)
-        elif flags_changed:
-            self.stats["tx_on_change"] += 1
-            self._send_status(t_s)
-        if k // 100 != self._slot100:
-            self._slot100 = k // 100
-            self.send(
-                "AmbientTemperature", {"AmbientTemperature": _clamp(o.temperature_meas, -40.0, 164.7)}, t_s
-            )
-        self.ticks += 1
-
-    def _send_status(self, t_s: float) -> None:
-        o = self.outputs
-        for name, channels in _frame_channels(self.n, "PlantStatusA", "PlantStatusB"):
-            sig: dict[str, float] = {}
-            for ch in channels:
-                i = ch - 1
-                sig[f"CoilCurrent{ch}"] = _clamp(o.i[i] * 1000.0, 0.0, _I_MAX_MA)
-                sig[f"SpoolPosition{ch}"] = _clamp(o.x[i] * 1000.0, 0.0, _X_MAX_MM)
-                sig[f"Deenergised{ch}"] = int(self.timed_out[i] or self.commands[i].mode == ValveMode.OFF)
-                sig[f"CommandTimeout{ch}"] = int(self.timed_out[i])
-            self.send(name, sig, t_s)
-
-    def safety(self) -> dict[str, Any]:
-        return {"timed_out": list(self.timed_out), "timeouts": self.stats["timeouts"],
-                "command_timeout_ms": self.timeout_ticks * self.tick_s * 1e3}
-
-
 class EcuNode(_Node):
     """The ECU on the bus: one controller per channel. Call :meth:`step` once per ECU period (10 ms).
 
-    Until the first usable PlantPressures arrives the ECU is in state init and sends safe (off) commands. See
-    the module docstring for the safe state and how it resumes.
+    It knows no scenario: each channel tracks the demand it receives. The reference of a period is the
+    midpoint of ``PressureDemandN`` and ``PressureDemandNextN`` (the demand one period ahead,
+    BrakePressureDemandNext), its rate the step between them; when the look-ahead frame is missing the reference is PressureDemandN and the
+    law estimates the rate itself. The reference in use is echoed as ``PressureRefN``. Until usable
+    PlantPressures *and* a usable demand have arrived the ECU is in state init and sends safe (off) commands.
+    A demand that stops or turns invalid is handled as lost sensors are (safe state, EcuFaults bit 4, resume
+    when it is valid again). ``tables``: one calibration table for every channel, or one per channel (from
+    ``hil calibrate``); without one the packaged nominal table is used and :attr:`table_source` says so.
     """
 
     ROLE = "ecu"
@@ -485,10 +321,11 @@ class EcuNode(_Node):
         self,
         bus: can.BusABC,
         codec: Codec,
-        sc: Scenario,
+        channels: int,
         controller: str,
         *,
-        table: CalibrationTable | None = None,
+        table: CalibrationTable | list[CalibrationTable] | None = None,
+        table_source: str | None = None,
         params: dict[str, float] | None = None,
         sensor_timeout_periods: int = 2,
         resume_periods: int = 2,
@@ -496,15 +333,17 @@ class EcuNode(_Node):
         e2e_config: E2EConfig | None = None,
         limits: plausibility.Limits = plausibility.DEFAULT_LIMITS,
     ) -> None:
-        n = len(sc.valves)
-        if n > 4:
-            raise ConfigError(f"scenario {sc.name!r} has {n} channels; the DBC carries at most 4")
+        n = int(channels)
+        if not 1 <= n <= 4:
+            raise ConfigError(f"the ECU has 1..4 channels (the DBC carries four), not {channels}; e.g. --channels 3")
         if sensor_timeout_periods < 1 or resume_periods < 1:
             raise ConfigError("sensor_timeout_periods and resume_periods must be at least 1")
         consumed = {
             "PlantPressures": (self.PERIOD, 0.0),  # ten frames per period; a period without one is a cycle missed
             "AmbientTemperature": (0.100, 0.050),
             "PlantStatusA": (0.010, 0.005),
+            "BrakePressureDemand": (0.010, 0.005),
+            "BrakePressureDemandNext": (0.010, 0.005),
         }
         if n >= 3:
             consumed["PlantStatusB"] = (0.010, 0.005)
@@ -512,24 +351,51 @@ class EcuNode(_Node):
         self.n = n
         self.limits = limits
         kw: dict[str, Any] = dict(params or {})
-        if controller not in TABLE_FREE_CONTROLLERS:
-            kw["table"] = table if table is not None else make_table()
+        if controller in TABLE_FREE_CONTROLLERS:
+            tables: list[CalibrationTable | None] = [None] * n
+            self.table_source = "none (the law takes no table)"
+        else:
+            if table is None:
+                tables = [nominal()] * n
+                self.table_source = table_source or "nominal (packaged valve-1 table; calibrate with `hil calibrate`)"
+            elif isinstance(table, CalibrationTable):
+                tables = [table] * n
+                self.table_source = table_source or "given"
+            else:
+                if not table:
+                    raise ConfigError("an empty list of calibration tables; give one per channel or one for all")
+                if len(table) not in (1, n):
+                    raise ConfigError(f"{len(table)} calibration tables for {n} channels; give one per channel "
+                                      "or one for all")
+                tables = list(table) * (n if len(table) == 1 else 1)
+                self.table_source = table_source or "given"
+        self.tables = tables
         self.controller = controller
-        self.ctrls = [make_controller(controller, period=self.PERIOD, **kw) for _ in range(self.n)]
+        self.ctrls = [
+            make_controller(controller, period=self.PERIOD, **kw, **({} if t is None else {"table": t}))
+            for t in tables
+        ]
         choices = (
             codec.database.get_message_by_name("EcuStatusA").get_signal_by_name("ActiveController").choices
         )
         labels = {str(label): int(raw) for raw, label in (choices or {}).items()}
         self.controller_raw = labels.get(controller, 0)
-        self.reference = sc.reference
         self.sensor_timeout_periods = sensor_timeout_periods
         self.resume_periods = resume_periods
         self._pp = self.receiver("PlantPressures")
+        self._dem_rx = self.receiver("BrakePressureDemand")
         self.pm = 0.0
         self.pw = [0.0] * 4
         self.temperature = 20.0
         self._fresh = False
         self._empty_periods = 0
+        self.demand = [0.0] * 4  #: newest usable demand per channel [Pa]
+        self.demand_next = [0.0] * 4  #: the demand one period ahead [Pa] (BrakePressureDemandNext)
+        self.rig_state = 0
+        self._demand_fresh = False
+        self._next_fresh = False
+        self._demand_seen = False
+        self._demand_empty_periods = 0
         self._ch_bad_now = [False] * self.n  # a frame of this period had this channel implausible
         self._ch_off = [False] * self.n  # channel held off for implausible values
         self._ch_good_periods = [0] * self.n
@@ -541,7 +407,7 @@ class EcuNode(_Node):
         self.commands: list[Command] = [SAFE_COMMAND] * self.n
         self.steps = 0
         self.stats.update(safe_entries=0, resumptions=0, channel_off=0, implausible_values=0,
-                          plant_timeouts_reported=0)
+                          plant_timeouts_reported=0, demand_safe_entries=0)
 
     def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
         if name == "PlantPressures":
@@ -565,6 +431,30 @@ class EcuNode(_Node):
             self.pm = pm
             self._fresh = True
             return any_ok
+        if name == "BrakePressureDemand":
+            new = []
+            for ch in range(self.n):
+                d = v[f"PressureDemand{ch + 1}"] * MPA
+                if not (math.isfinite(d) and 0.0 <= d <= self.limits.ref_max):
+                    self.event(t_s, "IMPLAUSIBLE", name, f"PressureDemand{ch + 1} {d / MPA!r} MPa")
+                    return False
+                new.append(d)
+            self.demand[: self.n] = new
+            self.rig_state = int(v.get("RigState", 0))
+            self._demand_fresh = True
+            self._demand_seen = True
+            return True
+        if name == "BrakePressureDemandNext":
+            ahead = []
+            for ch in range(self.n):
+                d = v[f"PressureDemandNext{ch + 1}"] * MPA
+                if not (math.isfinite(d) and 0.0 <= d <= self.limits.ref_max):
+                    self.event(t_s, "IMPLAUSIBLE", name, f"PressureDemandNext{ch + 1} {d / MPA!r} MPa")
+                    return False
+                ahead.append(d)
+            self.demand_next[: self.n] = ahead
+            self._next_fresh = True
+            return True
         if name == "AmbientTemperature":
             t_c = v["AmbientTemperature"]
             if not plausibility.temperature_ok(t_c, self.limits):
@@ -584,44 +474,66 @@ class EcuNode(_Node):
         return True
 
     def step(self, t_s: float) -> None:
-        """One control period at ``t_s`` seconds since the run's start (the reference's time base)."""
+        """One control period at ``t_s`` seconds of this node's time (only events and timeouts use it)."""
         self.t = t_s
         self._fresh = False
+        self._demand_fresh = False
+        self._next_fresh = False
         self._ch_bad_now = [False] * self.n
         self.drain(t_s)
         self._empty_periods = 0 if self._fresh else self._empty_periods + 1
+        self._demand_empty_periods = 0 if self._demand_fresh else self._demand_empty_periods + 1
         faults = 0
-        if self.state == STATE_INIT and self._fresh and self._pp.state is SmState.VALID:
+        demand_ok = self._dem_rx.state is SmState.VALID and self._demand_seen
+        if self.state == STATE_INIT and self._fresh and self._pp.state is SmState.VALID and demand_ok \
+                and self._demand_fresh:
             self.state = STATE_RUN
         if self.state != STATE_INIT:
             if self._empty_periods >= self.sensor_timeout_periods:
                 faults |= FAULT_SENSOR_TIMEOUT
             if self._pp.state is not SmState.VALID:
                 faults |= FAULT_SENSOR_INVALID
+            if self._demand_empty_periods >= self.sensor_timeout_periods or not demand_ok:
+                faults |= FAULT_DEMAND_LOST
             if faults and self.state == STATE_RUN:
                 self.state = STATE_SAFE
                 self.stats["safe_entries"] += 1
-                why = "sensor timeout" if faults & FAULT_SENSOR_TIMEOUT else f"PlantPressures {self._pp.state.value}"
+                if faults & FAULT_DEMAND_LOST:
+                    self.stats["demand_safe_entries"] += 1
+                if faults & FAULT_SENSOR_TIMEOUT:
+                    why = "sensor timeout"
+                elif faults & FAULT_SENSOR_INVALID:
+                    why = f"PlantPressures {self._pp.state.value}"
+                else:
+                    why = f"demand lost (BrakePressureDemand {self._dem_rx.state.value})"
                 self.event(t_s, "SAFE", "ecu", why)
-            elif not faults and self.state == STATE_SAFE and self._fresh:
+            elif not faults and self.state == STATE_SAFE and self._fresh and self._demand_fresh:
                 self.state = STATE_RUN
                 self.stats["resumptions"] += 1
                 for c in self.ctrls:
                     c.reset()
-                self.event(t_s, "RESUME", "ecu", "valid PlantPressures again")
+                self.event(t_s, "RESUME", "ecu", "valid PlantPressures and demand again")
         self._update_channels(t_s)
-        r = _clamp(self.reference.value(t_s), 0.0, _P_MAX_MASTER * MPA)
-        if not math.isfinite(r):
-            r = 0.0
-        rate = self.reference.rate(t_s)  # the ECU generates its reference, so it knows its slope
-        self.refs = [r] * self.n
+        # The reference of this period is the demand half a demand period ahead, the midpoint of PressureDemand
+        # and PressureDemandNext (when both came this period), its rate the step between them. The frame's age
+        # at this step is anywhere in 0..10 ms (the rig's and the ECU's phases are unrelated), so the midpoint
+        # neither lags nor leads on average; measured in lockstep it halves the ramp bias of using either end
+        # (docs/hil.md). Without a fresh look-ahead: the demand now, and the law estimates the rate itself.
+        look_ahead = self._next_fresh and self._demand_fresh
+        rates: list[float | None] = [None] * self.n
+        if look_ahead:
+            self.refs = [_clamp(0.5 * (self.demand[ch] + self.demand_next[ch]), 0.0, _P_MAX_MASTER * MPA)
+                         for ch in range(self.n)]
+            rates = [(self.demand_next[ch] - self.demand[ch]) / DEMAND_PERIOD for ch in range(self.n)]
+        else:
+            self.refs = [_clamp(self.demand[ch], 0.0, _P_MAX_MASTER * MPA) for ch in range(self.n)]
         commands: list[Command] = []
         for ch in range(self.n):
             cmd = SAFE_COMMAND
             if self.state == STATE_RUN and not self._ch_off[ch]:
                 try:
-                    meas = plausibility.measurement(self.pm, self.pw[ch], r, self.temperature, self.limits,
-                                                    pw_ref_rate=rate)
+                    meas = plausibility.measurement(self.pm, self.pw[ch], self.refs[ch], self.temperature,
+                                                    self.limits, pw_ref_rate=rates[ch])
                 except plausibility.PlausibilityError as err:
                     self.event(t_s, "IMPLAUSIBLE", f"channel {ch + 1}", str(err))
                     self.stats["implausible_values"] += 1
@@ -674,7 +586,7 @@ class EcuNode(_Node):
         refs = [r / MPA for r in self.refs]
         status: dict[str, float] = {
             "ActiveController": self.controller_raw,
-            "EcuFaults": self.faults & 0x0F,
+            "EcuFaults": self.faults & 0x1F,
             "EcuState": self.state,
             "PressureRef1": refs[0],
         }
@@ -689,6 +601,7 @@ class EcuNode(_Node):
 
     def safety(self) -> dict[str, Any]:
         return {"state": self.state, "faults": self.faults, "faults_seen": self.faults_seen,
+                "demand_safe_entries": self.stats["demand_safe_entries"], "table": self.table_source,
                 "safe_entries": self.stats["safe_entries"], "resumptions": self.stats["resumptions"],
                 "sensor_timeout_periods": self.sensor_timeout_periods}
 
@@ -724,3 +637,12 @@ class RecorderNode:
         file = getattr(self.writer, "file", None)
         if file is not None and not file.closed:
             file.flush()
+
+
+def __getattr__(name: str) -> Any:
+    # PlantNode lives in hil.rig with the plant model; the ECU side imports this module without it.
+    if name in ("PlantNode", "SensorHook"):
+        from hil import rig
+
+        return getattr(rig, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

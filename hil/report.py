@@ -3,7 +3,10 @@
 Everything here is computed from ``candump.log`` alone, read once with :func:`hil.candump.load_log`
 (python-can's reader, decoded through the project's codec), never from the nodes' memory, so the figures
 describe what went over the bus. RMSE pairing rule (:func:`hil.candump.tracking_rmse`): each WheelPressureN
-sample is compared with the newest PressureRefN at or before its timestamp.
+sample is compared with the newest PressureDemandN (the rig's demand, BrakePressureDemand) at or before its
+timestamp, over the scenario window: from the first demand frame with RigState run to the last demand frame
+of the scenario (:func:`scenario_window`). A log without demand frames (recorded before they existed) is
+judged against the ECU's PressureRefN over the whole log instead, and the summary says which.
 """
 
 from __future__ import annotations
@@ -16,7 +19,40 @@ import numpy as np
 from hil import candump
 from hil.codec import Codec
 
-__all__ = ["analyse", "plot_report"]
+__all__ = ["analyse", "demand_tracking", "plot_report", "scenario_window"]
+
+RIG_RUN, RIG_END = 1, 2
+
+
+def scenario_window(log: candump.Log) -> tuple[float, float] | None:
+    """(t0, t1) of the rig's scenario in log time: the first BrakePressureDemand frame with RigState run, and
+    one demand period after the last frame with RigState run (or the end frame). None if the rig never ran."""
+    t, state = log.series("RigState") if "BrakePressureDemand" in log.counts() else (np.empty(0), np.empty(0))
+    running = np.nonzero((state == RIG_RUN) | (state == RIG_END))[0]
+    if running.size == 0:
+        return None
+    t0 = float(t[running[0]])
+    ends = np.nonzero(state == RIG_END)[0]
+    if ends.size:
+        t1 = float(t[ends[0]])
+    else:
+        t1 = float(t[running[-1]]) + 0.010
+    return t0, t1
+
+
+def demand_tracking(log: candump.Log, channels: int) -> dict[str, object] | None:
+    """WheelPressureN against the newest PressureDemandN over :func:`scenario_window`; None without one."""
+    window = scenario_window(log)
+    if window is None:
+        return None
+    t0, t1 = window
+    by_ch = [candump.tracking_rmse(log, f"WheelPressure{ch}", f"PressureDemand{ch}", t0=t0, t1=t1)
+             for ch in range(1, channels + 1)]
+    wheel_t = log.messages("PlantPressures")
+    n = int(np.count_nonzero((wheel_t >= t0) & (wheel_t <= t1)))
+    return {"window_s": [round(t0, 6), round(t1, 6)], "span_s": round(t1 - t0, 6), "channels": channels,
+            "samples": n, "rmse_MPa_by_channel": by_ch, "rmse_MPa": float(np.mean(by_ch)),
+            "reference": "PressureDemandN (BrakePressureDemand), newest at or before each sample"}
 
 
 def _rate(ts: np.ndarray) -> float:
@@ -28,12 +64,26 @@ def analyse(log: candump.Log | str | os.PathLike[str], channels: int, codec: Cod
     """Summary of one run's log: RMSE (mean and per channel), frame counts, rates and gaps per message."""
     if not isinstance(log, candump.Log):
         log = candump.load_log(log, codec)
-    by_ch = [candump.tracking_rmse(log, f"WheelPressure{ch}", f"PressureRef{ch}") for ch in range(1, channels + 1)]
     counts = {name: n for name, n in sorted(log.counts().items()) if n}
+    tracking = demand_tracking(log, channels)
+    by_ref = None
+    if "EcuStatusA" in counts:
+        by_ref = [candump.tracking_rmse(log, f"WheelPressure{ch}", f"PressureRef{ch}")
+                  for ch in range(1, channels + 1)]
+    if tracking is not None:
+        by_ch = list(tracking["rmse_MPa_by_channel"])  # type: ignore[call-overload]
+    elif by_ref is not None:
+        by_ch = by_ref
+    else:
+        raise candump.LogError("the log holds neither BrakePressureDemand nor EcuStatusA frames: nothing to "
+                               "judge tracking against; record the whole bus")
     times = {name: log.messages(name) for name in counts}
     return {
         "rmse_MPa": float(np.mean(by_ch)),
         "rmse_MPa_by_channel": by_ch,
+        "rmse_reference": "PressureDemand" if tracking is not None else "PressureRef (no demand frames in the log)",
+        "tracking": tracking,
+        "rmse_vs_ecu_ref_MPa_by_channel": by_ref,
         "frames": counts,
         "rates_hz": {name: round(_rate(ts), 2) for name, ts in times.items()},
         "max_gap_ms": {name: round(float(np.max(np.diff(ts))) * 1e3, 3) for name, ts in times.items() if ts.size > 1},

@@ -38,10 +38,20 @@ def _bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser, hil-local")
     g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1, 0, 127.0.0.1:PORT")
     g.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s, e.g. 500000")
+    g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
+                   help="keep trying to reach the bus this long, e.g. while `hil bus` starts (default: 10)")
+
+
+def _param_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--param", action="append", default=[], metavar="K=V",
+                   help="controller gain, e.g. --param lam=3 --param k=0.1 (repeatable)")
+    p.add_argument("--params", metavar="FILE.toml", help="controller gains from a TOML file of key = number")
 
 
 def _scenario_options(p: argparse.ArgumentParser, duration_help: str) -> None:
-    p.add_argument("--scenario", default="tracking", help="scenario name (default: tracking)")
+    p.add_argument("--scenario", default="tracking", metavar="NAME|FILE.toml",
+                   help="built-in scenario name or a scenario TOML file (default: tracking; "
+                   "`hil plant --list-scenarios` lists them)")
     p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc); checked before anything runs")
     p.add_argument("--duration", type=float, help=duration_help)
     p.add_argument("--seed", type=int, help="sensor-noise seed (default: the scenario's)")
@@ -49,7 +59,7 @@ def _scenario_options(p: argparse.ArgumentParser, duration_help: str) -> None:
                    help="comma-separated valve presets, one channel each (1..4), e.g. valve1,valve2; "
                    "default: the scenario's")
     p.add_argument("--temperature", type=float, metavar="DEGC",
-                   help="ambient temperature in degC, -40..150 (default: the scenario's)")
+                   help="ambient temperature in degC, -40..125 (default: the scenario's)")
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
 
 
@@ -65,17 +75,31 @@ def add_subparsers(sub: Any) -> None:
     p.add_argument("--faults", metavar="FILE",
                    help="fault schedule (TOML, or YAML with pyyaml); see docs/reliability.md")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--table", metavar="TABLE.json",
+                   help="the ECU's calibration table from `hil calibrate` (default: the packaged nominal table)")
+    _param_options(p)
     _bus_options(p)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("plant", help="the plant emulator alone on a bus (e.g. against a real ECU)")
-    _scenario_options(p, "seconds to run (default: until Ctrl-C)")
+    p = sub.add_parser("plant", help="the rig: plant emulator and scenario sequencer (demand on the bus)")
+    _scenario_options(p, "scenario seconds to run, counted from the scenario start (default: the scenario's)")
+    p.add_argument("--start", choices=("ecu", "now"), default="ecu",
+                   help="ecu: start the scenario clock at the first valid EcuStatusA (default); now: at once")
+    p.add_argument("--list-scenarios", action="store_true", help="list the built-in scenarios and exit")
+    p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the plant side's faults apply")
     _bus_options(p)
     p.set_defaults(func=cmd_plant)
 
-    p = sub.add_parser("ecu", help="the ECU alone on a bus (e.g. against a real rig)")
+    p = sub.add_parser("ecu", help="the ECU alone on a bus: tracks the BrakePressureDemand it receives")
     p.add_argument("--controller", default="smc-lpd", help="controller name (default: smc-lpd)")
-    _scenario_options(p, "seconds to run (default: until Ctrl-C)")
+    p.add_argument("--channels", type=int, default=4, help="valve channels the ECU drives, 1..4 (default: 4)")
+    p.add_argument("--table", metavar="TABLE.json",
+                   help="calibration table from `hil calibrate` (default: the packaged nominal table)")
+    _param_options(p)
+    p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc); checked before anything runs")
+    p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the ECU side's faults apply")
+    p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
     _bus_options(p)
     p.set_defaults(func=cmd_ecu)
 
@@ -134,8 +158,8 @@ def _scenario(args: argparse.Namespace) -> Any:
         sc = sc.with_(valves=names)
     temperature = getattr(args, "temperature", None)
     if temperature is not None:
-        if not (math.isfinite(temperature) and -40.0 <= temperature <= 150.0):
-            raise ConfigError(f"--temperature {temperature} degC is outside -40..150 degC")
+        if not (math.isfinite(temperature) and -40.0 <= temperature <= 125.0):
+            raise ConfigError(f"--temperature {temperature} degC is outside the plant's -40..125 degC")
         sc = sc.with_(temperature_C=temperature)
     return sc
 
@@ -227,6 +251,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ConfigError("--lockstep runs on its own virtual bus; drop --bus/-i/-c/-b or drop --lockstep")
     dbc = _dbc(args)
     faults = _faults(args, dbc)
+    params = _params(args, controllers)
+    table, table_source = _table(args, sc.channels)
     spec = None if args.lockstep else _spec(args, may_start_broker=True)
     out = _out_dir(args.out)
     summary = run(
@@ -239,6 +265,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=not args.no_progress and sys.stderr.isatty(),
         faults=faults,
         dbc=dbc,
+        table=table,
+        table_source=table_source,
+        params=params,
     )
     for name, entry in summary["controllers"].items():
         rates = entry.get("rates_hz", {})
@@ -267,38 +296,166 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _params(args: argparse.Namespace, controllers: list[str]) -> dict[str, float]:
+    """--params FILE then --param K=V (the command line wins), checked against every chosen law's gains."""
+    from ecu.base import _REGISTRY
+
+    out: dict[str, float] = {}
+    path = getattr(args, "params", None)
+    if path:
+        import tomllib
+
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"--params {path}: no such file; give a TOML file of `name = number` lines") from None
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"--params {path}: cannot read it as TOML ({err}); fix the file") from err
+        for k, v in data.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"--params {path}: key '{k}' is {v!r}; give a finite number, e.g. {k} = 3.0")
+            out[k] = float(v)
+    for item in getattr(args, "param", []) or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        try:
+            num = float(value)
+        except ValueError:
+            num = math.nan
+        if not sep or not key or not math.isfinite(num):
+            raise ConfigError(f"--param {item!r}: write NAME=NUMBER, e.g. --param lam=3")
+        out[key] = num
+    for name in controllers:
+        known = getattr(_REGISTRY.get(name), "defaults", {})
+        unknown = sorted(set(out) - set(known))
+        if unknown:
+            import difflib
+
+            hints = [f"{u} (did you mean {m[0]}?)" if (m := difflib.get_close_matches(u, list(known), n=1)) else u
+                     for u in unknown]
+            raise ConfigError(f"controller {name!r} has no gain {', '.join(hints)}; its gains: "
+                              f"{', '.join(f'{k}={v:g}' for k, v in known.items()) or 'none'}")
+    return out
+
+
+def _table(args: argparse.Namespace, channels: int) -> tuple[Any, str | None]:
+    path = getattr(args, "table", None)
+    if path is None:
+        return None, None
+    from hil.tables import load_table
+
+    tables, meta = load_table(path)
+    if len(tables) not in (1, channels) and len(tables) < channels:
+        raise ConfigError(f"--table {path} holds {len(tables)} channel(s) but the ECU drives {channels}; "
+                          f"calibrate {channels} channels or give --channels {len(tables)}")
+    return tables[:channels] if len(tables) >= channels else tables, f"{path} ({meta})"
+
+
+def _node_faults(args: argparse.Namespace, dbc: str | None, role: str) -> Any:
+    schedule = _faults(args, dbc)
+    if schedule is None:
+        return None
+    if schedule.restarts():
+        raise ConfigError(f"--faults {args.faults}: process restarts (ecu_restart, plant_restart) are carried out "
+                          "by `hil run --faults`, not by one node; remove them here")
+    if role == "ecu" and schedule.sensor():
+        raise ConfigError(f"--faults {args.faults}: sensor faults belong to the plant side; give them to "
+                          "`hil plant --faults`")
+    return schedule
+
+
+def _list_scenarios() -> int:
+    from hil.scenarios import describe_builtins
+
+    for name, desc in describe_builtins():
+        print(f"{name:14s} {desc}")
+    return 0
+
+
 def _run_node(role: str, args: argparse.Namespace) -> int:
     from hil.codec import Codec, load_database
-    from hil.nodes import EcuNode, PlantNode
+    from hil.nodes import EcuNode
     from hil.rt import PeriodicLoop
     from hil.runner import ECU_PERIOD, PLANT_PERIOD, open_bus
 
-    sc = _scenario(args)
-    duration = _duration(args.duration, None)
-    controllers = _controller(args.controller, allow_all=False) if role == "ecu" else []
+    node: Any
+    if role == "plant":
+        if args.list_scenarios:
+            return _list_scenarios()
+        sc = _scenario(args)
+        duration = _duration(args.duration, sc.duration)
+        controllers: list[str] = []
+    else:
+        controllers = _controller(args.controller, allow_all=False)
+        duration = _duration(args.duration, None)
+        if not 1 <= args.channels <= MAX_CHANNELS:
+            raise ConfigError(f"--channels {args.channels}: the DBC carries 1..{MAX_CHANNELS}, e.g. --channels 3")
+        params = _params(args, controllers)
+        table, table_source = _table(args, args.channels)
     dbc = _dbc(args)
+    faults = _node_faults(args, dbc, role)
     spec = _spec(args, may_start_broker=False)
     codec = Codec(load_database(dbc))
-    with open_bus(spec.kwargs) as bus:
-        node: Any
+    from hil.faults import FaultBus, InjectionLog, SensorFaults
+
+    bus_faults = faults.for_bus(role, codec) if faults is not None else []
+    inj = InjectionLog()
+    with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as raw_bus:
+        bus: Any = FaultBus(raw_bus, bus_faults, codec, inj, role) if bus_faults else raw_bus
         if role == "plant":
-            node, period = PlantNode(bus, codec, sc), PLANT_PERIOD
+            from hil.rig import PlantNode
+
+            node = PlantNode(bus, codec, sc, start=args.start, duration=duration)
+            if faults is not None and faults.sensor():
+                node.sensor_hook = SensorFaults(faults.sensor(), inj, faults.seed)
+            period = PLANT_PERIOD
+            what = (f"rig: scenario {sc.name!r} ({sc.channels} channel(s), {duration:g} s"
+                    f"{', starts when the ECU is on the bus' if args.start == 'ecu' else ''})")
         else:
-            node, period = EcuNode(bus, codec, sc, controllers[0]), ECU_PERIOD
+            node = EcuNode(bus, codec, args.channels, controllers[0], table=table, table_source=table_source,
+                           params=params)
+            period = ECU_PERIOD
+            what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
         node.epoch = time.time()
+        inj.epoch = node.epoch
         loop = PeriodicLoop(period, name=role)
-        print(f"{role} on {spec.describe()}; Ctrl-C to stop", file=sys.stderr)
+        print(f"{what}; on {spec.describe()}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        fbus = bus if isinstance(bus, FaultBus) else None
+
+        def work(k: int, t: float) -> None:
+            if fbus is not None:
+                fbus.advance(t)
+            node.step(t)
+
+        ticks = None
+        if role == "ecu" and duration is not None:
+            ticks = int(round(duration / period))
+        interrupted = False
         try:
-            loop.run(
-                lambda k, t: node.step(t), ticks=None if duration is None else int(round(duration / period))
-            )
+            loop.run(work, ticks=ticks, should_stop=(lambda: node.finished) if role == "plant" else None)
         except KeyboardInterrupt:
-            pass
+            interrupted = True
         stats = loop.stats()
         stats["node"] = dict(node.stats)
         stats["e2e"] = node.e2e_summary()
         stats["safety"] = node.safety()
+        if role == "plant":
+            t_sc = node.scenario_time()
+            stats["scenario"] = {"name": sc.name, "source": sc.source, "duration_s": duration,
+                                 "started": node.start_tick is not None,
+                                 "scenario_time_s": None if t_sc is None else round(t_sc, 6),
+                                 "completed": bool(node.finished), "interrupted": interrupted}
+        else:
+            stats["table"] = node.table_source
+            stats["params"] = params
+        if inj.records:
+            stats["injections"] = len(inj.records)
     print(json.dumps(stats, indent=2))
+    if role == "plant" and not node.finished:
+        why = "it never started (no valid EcuStatusA seen)" if node.start_tick is None else \
+            f"stopped at scenario time {node.scenario_time():.3f} s of {duration:g} s"
+        print(f"scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -336,8 +493,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.parent and not out.parent.exists():
         raise ConfigError(f"--out {out}: directory {out.parent} does not exist; create it first")
-    end = None if duration is None else time.monotonic() + duration
-    with open_bus(spec.kwargs) as bus:
+    with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
+        end = None if duration is None else time.monotonic() + duration
         writer = can.CanutilsLogWriter(str(out), channel="vcan0")
         rec = RecorderNode(bus, writer)
         try:

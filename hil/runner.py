@@ -130,16 +130,35 @@ def _kw(interface: str | None, channel: str | None, bitrate: int | None) -> dict
     return kw
 
 
-def open_bus(kwargs: dict[str, Any]) -> can.BusABC:
-    """``can.Bus(**kwargs)``, python-can's errors mapped to :class:`BusError` with a hint how to fix."""
-    try:
-        return can.Bus(**kwargs)
-    except (can.CanError, NotImplementedError, ValueError, OSError) as err:
-        shown = ", ".join(f"{k}={v!r}" for k, v in kwargs.items()) or "python-can's configuration"
-        raise BusError(
-            f"cannot open the CAN bus ({shown}): {err}; "
-            "check -i/-c/-b, the driver, or python-can's config file"
-        ) from err
+def open_bus(kwargs: dict[str, Any], connect_timeout: float = 0.0) -> can.BusABC:
+    """``can.Bus(**kwargs)``, python-can's errors mapped to :class:`BusError` with a hint how to fix.
+
+    ``connect_timeout`` > 0: keep retrying a bus that cannot be opened yet (``hil bus`` still starting, a
+    container coming up) for that many seconds, saying once on stderr that it waits.
+    """
+    import sys
+
+    if not (math.isfinite(connect_timeout) and connect_timeout >= 0):
+        raise ConfigError(f"--connect-timeout {connect_timeout} must be a number of seconds >= 0")
+    deadline = time.monotonic() + connect_timeout
+    said = False
+    while True:
+        try:
+            return can.Bus(**kwargs)
+        except (can.CanError, NotImplementedError, ValueError, OSError) as err:
+            shown = ", ".join(f"{k}={v!r}" for k, v in kwargs.items()) or "python-can's configuration"
+            retry = isinstance(err, (can.CanInitializationError, OSError)) and time.monotonic() < deadline
+            if not retry:
+                waited = f" (tried for {connect_timeout:g} s)" if connect_timeout > 0 else ""
+                raise BusError(
+                    f"cannot open the CAN bus ({shown}){waited}: {err}; "
+                    "check -i/-c/-b, that the bus (e.g. `hil bus`) is up, the driver, or python-can's config file"
+                ) from err
+            if not said:
+                print(f"waiting up to {connect_timeout:g} s for the bus ({shown}): {err}", file=sys.stderr,
+                      flush=True)
+                said = True
+            time.sleep(0.2)
 
 
 # ---------------------------------------------------------------------------------------- lockstep
@@ -186,6 +205,7 @@ def run_lockstep(
     *,
     faults: Any = None,
     dbc: str | os.PathLike[str] | None = None,
+    params: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """Plant and ECU nodes in this process on a private in-process bus, simulated time; writes the log.
 
@@ -229,7 +249,7 @@ def run_lockstep(
         return node
 
     def new_ecu() -> Any:
-        return EcuNode(bus_for("ecu"), codec, sc, controller, table=table)
+        return EcuNode(bus_for("ecu"), codec, sc.channels, controller, table=table, params=params)
 
     # process faults: tick -> actions
     actions: dict[int, list[tuple[str, str, int]]] = {}
@@ -322,6 +342,7 @@ class RunOptions:
     soak: bool = False  #: nodes send sequence frames, the recorder checks them, RSS is sampled
     max_timing_samples: int | None = None  #: cap the loops' timing samples (bounded memory for soaks)
     rss_warmup_s: float = 5.0  #: when the "start" RSS is read, after the common start instant
+    params: dict[str, float] | None = None  #: controller gains (--param / --params)
 
 
 def _child_setup() -> int:
@@ -381,7 +402,7 @@ def _node_main(
                 if schedule.sensor():
                     node.sensor_hook = SensorFaults(schedule.sensor(), inj, schedule.seed)
             else:
-                node = EcuNode(bus, codec, sc, controller, table=table)
+                node = EcuNode(bus, codec, sc.channels, controller, table=table, params=opts.params)
             node.soak = opts.soak
             if activate is None:
                 q.put(("ready", role, os.getpid(), None))
@@ -835,7 +856,7 @@ def _analyse_job(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], m
 
 def _lockstep_sim(job: tuple[Scenario, str, Path, Any, float, str, RunOptions]) -> dict[str, Any]:
     sc, name, run_dir, table, duration, _, opts = job
-    return run_lockstep(sc, name, run_dir, table, duration, faults=opts.faults, dbc=opts.dbc)
+    return run_lockstep(sc, name, run_dir, table, duration, faults=opts.faults, dbc=opts.dbc, params=opts.params)
 
 
 def _noop(_: int) -> None:
@@ -866,6 +887,9 @@ def run(
     progress: bool = True,
     faults: Any = None,
     dbc: str | os.PathLike[str] | None = None,
+    table: Any = None,
+    table_source: str | None = None,
+    params: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """Run each controller in turn; write DIR[/<controller>]/candump.log, report.png, events.jsonl,
     faults.jsonl (with ``faults``) and DIR/summary.json.
@@ -884,14 +908,19 @@ def run(
         faults.validate(codec)
     if spec is None and not lockstep:
         spec = resolve_bus()
-    opts = RunOptions(faults=faults, dbc=dbc_path)
-    table = make_table() if any(c not in TABLE_FREE_CONTROLLERS for c in controllers) else None
+    opts = RunOptions(faults=faults, dbc=dbc_path, params=params or None)
+    if table is None and any(c not in TABLE_FREE_CONTROLLERS for c in controllers):
+        table = make_table()
+        table_source = "nominal (packaged valve-1 table)"
     out.mkdir(parents=True, exist_ok=True)
     summary: dict[str, Any] = {
         "duration_s": duration,
         "scenario": sc.name,
         "seed": sc.seed,
         "mode": "lockstep" if lockstep else "realtime",
+        "scenario_source": sc.source,
+        "table": table_source,
+        "params": params or {},
         "controllers": {},
     }
     if dbc_path is not None:

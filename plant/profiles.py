@@ -84,5 +84,9 @@ class Profile:
             return (v1 - v0) * 0.5 * math.pi * math.sin(math.pi * s) / (t1 - t0)
         return (v1 - v0) / (t1 - t0)
 
+    def shifted(self, dt: float) -> Profile:
+        """The same profile starting ``dt`` seconds later (held at its first value before that)."""
+        return Profile(tuple(t + dt for t in self.times), self.values, self.shapes)
+
     def scaled(self, factor: float) -> Profile:
         return Profile(self.times, tuple(v * factor for v in self.values), self.shapes)

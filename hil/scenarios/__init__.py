@@ -1,0 +1,221 @@
+"""Scenarios: what the rig runs (valves per channel, master-pressure profile, demand profile, temperature,
+sensor seed, duration), kept as TOML files.
+
+A scenario belongs to the rig side only: the plant emulator (``hil plant``) runs it and sends the demand on
+the bus as ``BrakePressureDemand``; the ECU never sees a scenario. The built-in scenarios are the ``*.toml``
+files next to this module (``hil plant --list-scenarios``); a user's own is any file with the same keys
+(``--scenario my.toml``). Keys, units at the edge (MPa, s, degC):
+
+``description``  text
+``duration_s``   scenario time the rig runs [s], > 0
+``temperature_C`` ambient temperature [degC], -40..125
+``seed``         sensor-noise seed, integer >= 0
+``valves``       one valve preset per channel, 1..4 of them (``plant.params.VALVE_PRESETS``)
+``master_MPa``   master-cylinder pressure profile: ``[[t_s, p_MPa], [t_s, p_MPa, "smooth"], ...]``
+``demand_MPa``   the pressure demand, the same form; one profile for every channel
+
+A point's optional third entry is the shape of the segment that ends there: ``linear`` (default),
+``smooth`` (raised cosine) or ``step``; the value is held after the last point. A malformed file is refused
+with one line naming the file, the key and the fix.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib.resources
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from hil.errors import ConfigError
+from plant.profiles import Profile
+
+__all__ = ["BUILTIN", "Scenario", "builtin_names", "load_scenario", "scenario", "tracking_master",
+           "tracking_reference"]
+
+MPA = 1.0e6
+T_MIN_C, T_MAX_C = -40.0, 125.0  #: the plant's temperature range (plant.params.PlantConfig)
+MAX_CHANNELS = 4  #: the DBC carries demands, pressures and commands for four channels
+
+_KEYS = {
+    "description": "text",
+    "duration_s": "seconds > 0",
+    "temperature_C": f"degC in {T_MIN_C:g}..{T_MAX_C:g}",
+    "seed": "an integer >= 0",
+    "valves": 'a list of 1..4 valve presets, e.g. ["valve1", "valve2"]',
+    "master_MPa": 'a list of [t_s, p_MPa] or [t_s, p_MPa, "smooth"] points',
+    "demand_MPa": 'a list of [t_s, p_MPa] or [t_s, p_MPa, "smooth"] points',
+}
+_REQUIRED = ("duration_s", "valves", "master_MPa", "demand_MPa")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything the rig runs. Profiles in SI (Pa against seconds of scenario time)."""
+
+    name: str
+    valves: tuple[str, ...]
+    master: Profile
+    demand: Profile
+    duration: float
+    temperature_C: float = 20.0
+    seed: int = 0
+    description: str = ""
+    source: str = ""  #: the TOML file it came from ("" when built in Python)
+
+    @property
+    def reference(self) -> Profile:
+        """The demand, under the name the offline experiments (no CAN) use for it."""
+        return self.demand
+
+    @property
+    def channels(self) -> int:
+        return len(self.valves)
+
+    def with_(self, **changes: Any) -> Scenario:
+        return replace(self, **changes)
+
+
+def _builtin_dir() -> Path:
+    return Path(str(importlib.resources.files("hil.scenarios")))
+
+
+def builtin_names() -> list[str]:
+    """Names of the scenarios shipped with the package (the ``*.toml`` files of this package)."""
+    return sorted(p.stem for p in _builtin_dir().glob("*.toml"))
+
+
+def _fail(where: str, key: str, problem: str) -> ConfigError:
+    return ConfigError(f"{where}: key '{key}' {problem}; expected {_KEYS.get(key, '?')}")
+
+
+def _number(where: str, key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise _fail(where, key, f"is {v!r}, not a finite number")
+    return float(v)
+
+
+def _profile(where: str, key: str, v: Any) -> Profile:
+    if not isinstance(v, list) or not v:
+        raise _fail(where, key, f"is {v!r}, not a non-empty list of points")
+    points: list[tuple[float, float] | tuple[float, float, str]] = []
+    for j, p in enumerate(v):
+        if not isinstance(p, list) or len(p) not in (2, 3):
+            raise _fail(where, key, f"point {j + 1} is {p!r}, not [t_s, p_MPa] or [t_s, p_MPa, shape]")
+        t = _number(where, key, p[0])
+        pv = _number(where, key, p[1])
+        if not 0.0 <= pv <= 10.0:
+            raise _fail(where, key, f"point {j + 1} has pressure {pv} MPa, outside the sensors' 0..10 MPa")
+        if len(p) == 3:
+            points.append((t, pv * MPA, p[2]))
+        else:
+            points.append((t, pv * MPA))
+    try:
+        return Profile.from_points(points)
+    except ConfigError as err:
+        raise _fail(where, key, str(err)) from None
+
+
+def from_mapping(data: dict[str, Any], name: str, where: str) -> Scenario:
+    """A :class:`Scenario` from the keys of a scenario file; ConfigError naming ``where`` and the key."""
+    from plant.params import VALVE_PRESETS
+
+    for key in data:
+        if key not in _KEYS:
+            close = difflib.get_close_matches(key, list(_KEYS), n=1)
+            hint = f"did you mean '{close[0]}'?" if close else f"known keys: {', '.join(_KEYS)}"
+            raise ConfigError(f"{where}: unknown key '{key}'; {hint}")
+    for key in _REQUIRED:
+        if key not in data:
+            raise ConfigError(f"{where}: key '{key}' is missing; add it ({_KEYS[key]})")
+    duration = _number(where, "duration_s", data["duration_s"])
+    if duration <= 0:
+        raise _fail(where, "duration_s", f"is {duration}, not positive")
+    temperature = _number(where, "temperature_C", data.get("temperature_C", 20.0))
+    if not T_MIN_C <= temperature <= T_MAX_C:
+        raise _fail(where, "temperature_C", f"is {temperature}, outside the range")
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise _fail(where, "seed", f"is {seed!r}")
+    valves = data["valves"]
+    if not isinstance(valves, list) or not 1 <= len(valves) <= MAX_CHANNELS:
+        raise _fail(where, "valves", f"is {valves!r}")
+    for v in valves:
+        if v not in VALVE_PRESETS:
+            close = difflib.get_close_matches(str(v), list(VALVE_PRESETS), n=1)
+            hint = f"did you mean '{close[0]}'?" if close else f"known: {', '.join(sorted(VALVE_PRESETS))}"
+            raise ConfigError(f"{where}: key 'valves' names unknown valve preset {v!r}; {hint}")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise _fail(where, "description", f"is {description!r}")
+    return Scenario(
+        name=name,
+        valves=tuple(valves),
+        master=_profile(where, "master_MPa", data["master_MPa"]),
+        demand=_profile(where, "demand_MPa", data["demand_MPa"]),
+        duration=duration,
+        temperature_C=temperature,
+        seed=seed,
+        description=description,
+        source=where,
+    )
+
+
+def load_scenario(path: str | Path, name: str | None = None) -> Scenario:
+    """Read a scenario file; ConfigError with the file, the key and the fix when it is malformed."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: no such scenario file; give a .toml path or one of {', '.join(builtin_names())}") \
+            from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{p}: cannot read the scenario file ({err}); check the path and permissions") from err
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{p}: not valid TOML ({err}); fix the syntax there") from err
+    return from_mapping(data, name or p.stem, str(p))
+
+
+def scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name (``tracking``), or a scenario file by path (``my.toml``)."""
+    known = builtin_names()
+    if name_or_path in known:
+        return load_scenario(_builtin_dir() / f"{name_or_path}.toml", name_or_path)
+    if name_or_path.endswith(".toml") or "/" in name_or_path or Path(name_or_path).is_file():
+        return load_scenario(name_or_path)
+    close = difflib.get_close_matches(name_or_path, known, n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise ConfigError(f"unknown scenario {name_or_path!r}; {hint}known: {', '.join(known)}, or a path to a .toml file")
+
+
+def describe_builtins() -> list[tuple[str, str]]:
+    """(name, description) of every built-in scenario."""
+    return [(n, scenario(n).description) for n in builtin_names()]
+
+
+def tracking_master() -> Profile:
+    """The tracking scenario's master-pressure profile (the driver presses at 1 MPa/s, then holds)."""
+    return scenario("tracking").master
+
+
+def tracking_reference() -> Profile:
+    """The tracking scenario's demand (Fig 15's dynamical reference)."""
+    return scenario("tracking").demand
+
+
+class _Builtins(dict[str, Scenario]):
+    """``BUILTIN[name]``: the built-in scenarios, read from their files on first use."""
+
+    def __missing__(self, key: str) -> Scenario:
+        if key not in builtin_names():
+            raise KeyError(key)
+        sc = scenario(key)
+        self[key] = sc
+        return sc
+
+
+BUILTIN: dict[str, Scenario] = _Builtins()

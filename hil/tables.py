@@ -1,0 +1,87 @@
+"""Calibration tables on disk: the JSON ``hil calibrate`` writes and ``hil ecu --table`` reads.
+
+Format (MPa and mA at this edge, SI inside :class:`ecu.calibration.CalibrationTable`)::
+
+    {"temperature_C": 20.0, "source": "...",
+     "channels": [{"channel": 1, "slope_mA_per_MPa": 43.5, "offset_mA": 85.8,
+                   "points": [[current_mA, drop_MPa], ...], "residual_MPa": 0.004}, ...]}
+
+``points`` are the measured (current, settled drop) pairs; the ECU uses the fitted line of eq (21)
+(``slope``, ``offset``), as the paper's look-up table does.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+from ecu.calibration import CalibrationTable
+from hil.errors import ConfigError
+
+__all__ = ["load_table", "save_table", "table_entry"]
+
+MPA = 1.0e6
+
+
+def table_entry(channel: int, table: CalibrationTable, residual_MPa: float) -> dict[str, Any]:
+    """One channel's entry of a table file."""
+    return {"channel": channel, "slope_mA_per_MPa": table.slope * 1e3 * MPA, "offset_mA": table.offset * 1e3,
+            "points": [[round(i * 1e3, 4), round(d / MPA, 6)] for i, d in zip(table.currents, table.drops)],
+            "residual_MPa": residual_MPa}
+
+
+def save_table(path: str | os.PathLike[str], entries: list[dict[str, Any]], temperature_C: float | None,
+               **meta: Any) -> None:
+    """Write a table file (entries from :func:`table_entry`)."""
+    doc = {"temperature_C": temperature_C, **meta, "channels": entries}
+    Path(path).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+
+
+def _num(where: str, key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(f"{where}: '{key}' is {v!r}, not a finite number; rerun `hil calibrate` or fix it")
+    return float(v)
+
+
+def load_table(path: str | os.PathLike[str]) -> tuple[list[CalibrationTable], str]:
+    """Tables per channel (channel order) and a short description; ConfigError naming the problem."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"--table {p}: no such file; make one with `hil calibrate --out {p}`") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ConfigError(f"--table {p}: not a readable JSON table ({err}); make one with `hil calibrate`") from err
+    if not isinstance(doc, dict) or not isinstance(doc.get("channels"), list) or not doc["channels"]:
+        raise ConfigError(f"--table {p}: needs a non-empty 'channels' list; make one with `hil calibrate`")
+    tables: list[tuple[int, CalibrationTable]] = []
+    for j, entry in enumerate(doc["channels"]):
+        where = f"--table {p}: channels[{j}]"
+        if not isinstance(entry, dict):
+            raise ConfigError(f"{where} is not an object")
+        ch = entry.get("channel", j + 1)
+        if isinstance(ch, bool) or not isinstance(ch, int) or not 1 <= ch <= 4:
+            raise ConfigError(f"{where}: 'channel' is {ch!r}, not 1..4")
+        slope = _num(where, "slope_mA_per_MPa", entry.get("slope_mA_per_MPa"))
+        offset = _num(where, "offset_mA", entry.get("offset_mA"))
+        if not 1.0 <= slope <= 1000.0 or not -1000.0 <= offset <= 1500.0:
+            raise ConfigError(f"{where}: slope {slope} mA/MPa or offset {offset} mA is not a valve's line "
+                              "(slope 1..1000 mA/MPa, offset -1000..1500 mA); recalibrate")
+        base = CalibrationTable.from_line(slope * 1e-3 / MPA, offset * 1e-3)
+        points = entry.get("points") or []
+        try:
+            cur = tuple(float(a) * 1e-3 for a, _ in points)
+            drops = tuple(float(b) * MPA for _, b in points)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: 'points' must be [[current_mA, drop_MPa], ...]") from None
+        table = CalibrationTable(cur, drops, base.slope, base.offset) if len(cur) >= 2 else base
+        tables.append((ch, table))
+    chans = [c for c, _ in tables]
+    if sorted(chans) != list(range(1, len(chans) + 1)):
+        raise ConfigError(f"--table {p}: channels {chans}; give channels 1..N once each")
+    t = doc.get("temperature_C")
+    desc = f"{len(tables)} channel(s)" + (f", calibrated at {t:g} degC" if isinstance(t, (int, float)) else "")
+    return [tb for _, tb in sorted(tables, key=lambda x: x[0])], desc
