@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
 from typing import Any
 
 import can
@@ -45,7 +44,6 @@ from hil.errors import CodecError, ConfigError
 
 __all__ = [
     "EcuNode",
-    "PlantNode",  # hil.rig.PlantNode, imported on first use so the ECU's code never loads the plant
     "RecorderNode",
     "SOAK_IDS",
     "TABLE_FREE_CONTROLLERS",
@@ -306,9 +304,10 @@ class EcuNode(_Node):
 
     It knows no scenario: each channel tracks the demand it receives. The reference of a period is the
     midpoint of ``PressureDemandN`` and ``PressureDemandNextN`` (the demand one period ahead,
-    BrakePressureDemandNext), its rate the step between them; when the look-ahead frame is missing the reference is PressureDemandN and the
-    law estimates the rate itself. The reference in use is echoed as ``PressureRefN``. Until usable
-    PlantPressures *and* a usable demand have arrived the ECU is in state init and sends safe (off) commands.
+    BrakePressureDemandNext), its rate the step between them; when the look-ahead frame is missing the
+    reference is PressureDemandN and the law estimates the rate itself. The reference in use is echoed as
+    ``PressureRefN``. Until usable PlantPressures *and* a usable demand have arrived the ECU is in state init
+    and sends safe (off) commands.
     A demand that stops or turns invalid is handled as lost sensors are (safe state, EcuFaults bit 4, resume
     when it is valid again). ``tables``: one calibration table for every channel, or one per channel (from
     ``hil calibrate``); without one the packaged nominal table is used and :attr:`table_source` says so.

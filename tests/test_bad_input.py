@@ -93,7 +93,7 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["plant", "--bus", "local", "-c", "localhost:http"], "must be HOST:PORT"),
         (["bus", "--port", "70000"], "--port 70000"),
         (["run", "--seed", "-1"], "--seed -1"),
-        (["run", "--temperature", "300"], "outside -40..150"),
+        (["run", "--temperature", "300"], "outside the plant's -40..125"),
         (["run", "--lockstep", "--out", "/proc/hil-cannot-be-here"], "cannot create the directory"),
     ],
 )

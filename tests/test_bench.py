@@ -38,7 +38,7 @@ def test_bench_smoke_prints_and_writes_every_key(tmp_path: Path, capsys: pytest.
     assert data["e2e_commands"] > 0 and data["e2e_latency_p50_ms"] > 0
     # not timing: deterministic results of the same run
     assert data["vector_matches_scalar"] is True
-    assert data["bus_load_500k"] == pytest.approx(0.4347, abs=1e-3)
+    assert data["bus_load_500k"] == pytest.approx(0.4887, abs=1e-3)
     assert data["details"]["machine"]["cpus"] >= 1
     assert not multiprocessing.active_children()  # every child of the e2e harness was reaped
 

@@ -66,6 +66,8 @@ def test_sample_log_contents(log: candump.Log) -> None:
         "ValveCommandB": 0,
         "EcuStatusA": 50,
         "EcuStatusB": 0,
+        "BrakePressureDemand": 0,  # the sample log predates the demand frames
+        "BrakePressureDemandNext": 0,
     }
     assert len(log.frames) == 654
     first = log.frames[0]

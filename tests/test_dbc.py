@@ -21,6 +21,8 @@ MESSAGES = {
     "ValveCommandB": (0x201, "ECU", 10),
     "EcuStatusA": (0x210, "ECU", 10),
     "EcuStatusB": (0x211, "ECU", 10),
+    "BrakePressureDemand": (0x180, "PLANT", 10),
+    "BrakePressureDemandNext": (0x181, "PLANT", 10),
 }
 
 # (message, signal, start, length, scale, offset, minimum, maximum): the layout the specification fixes.
@@ -55,12 +57,16 @@ LAYOUT = [
         )
     ],
     ("EcuStatusA", "ActiveController", 0, 4, 1, 0, 0, 5),
-    ("EcuStatusA", "EcuFaults", 4, 8, 1, 0, 0, 15),
+    ("EcuStatusA", "EcuFaults", 4, 8, 1, 0, 0, 31),
     ("EcuStatusA", "PressureRef1", 12, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusA", "PressureRef2", 24, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusA", "EcuState", 36, 3, 1, 0, 0, 2),
     ("EcuStatusB", "PressureRef3", 0, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusB", "PressureRef4", 12, 12, 0.0025, 0, 0, 10.2375),
+    *[("BrakePressureDemand", f"PressureDemand{i + 1}", 12 * i, 12, 0.0025, 0, 0, 10.2375) for i in range(4)],
+    ("BrakePressureDemand", "RigState", 48, 2, 1, 0, 0, 2),
+    *[("BrakePressureDemandNext", f"PressureDemandNext{i + 1}", 12 * i, 12, 0.0025, 0, 0, 10.2375)
+      for i in range(4)],
 ]
 
 
@@ -271,18 +277,18 @@ def test_frame_bits_refuse_fd_lengths() -> None:
 def test_bus_load_four_channels_under_half(db: Database) -> None:
     report = bus_load(db, bitrate=500_000, channels=4)
     assert report["total"] <= 0.50
-    assert report["total"] == pytest.approx((135_000 + 6 * 13_500 + 1_350) / 500_000)  # 0.4347
+    assert report["total"] == pytest.approx((135_000 + 8 * 13_500 + 1_350) / 500_000)  # 0.4887
     assert report["messages"]["PlantPressures"]["load"] == pytest.approx(0.27)
     assert report["skipped"] == []
     table = format_budget(report)
     assert "| 0x100 | PlantPressures | 8 | 1 ms | 135 | 135,000 | 27.00 % |" in table
-    assert "**43.47 %**" in table
+    assert "**48.87 %**" in table
 
 
 def test_bus_load_two_channels_drops_the_second_pair(db: Database) -> None:
     report = bus_load(db, channels=2)
     assert set(report["skipped"]) == {"PlantStatusB", "ValveCommandB", "EcuStatusB"}
-    assert report["total"] == pytest.approx((135_000 + 3 * 13_500 + 1_350) / 500_000)
+    assert report["total"] == pytest.approx((135_000 + 5 * 13_500 + 1_350) / 500_000)  # demand frames always
 
 
 @pytest.mark.parametrize("channels", [0, 5])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from ecu import (
@@ -15,6 +16,7 @@ from ecu import (
     controller_names,
     make_controller,
 )
+from ecu.calibration import nominal
 from ecu.lpd import default_table
 from hil.errors import ConfigError
 from hil.experiments import calibrate
@@ -49,8 +51,21 @@ def test_ol_lpd_is_eq21() -> None:
     c = make_controller("ol-lpd")
     cmd = c.step(Measurement(3.0 * MPA, 0.0, 1.5 * MPA))
     assert cmd.mode == MODE_CURRENT
-    assert cmd.current == pytest.approx(VALVE1.critical_current(1.5 * MPA), rel=1e-9)
+    # the packaged nominal table is valve 1's sweep, within 0.1 % of eq (21) for valve 1
+    assert cmd.current == pytest.approx(VALVE1.critical_current(1.5 * MPA), rel=1e-3)
+    assert cmd.current == pytest.approx(nominal().current_for_drop(1.5 * MPA), rel=1e-12)
     assert c.step(Measurement(1.0 * MPA, 0.0, 1.5 * MPA)).current == 0.0  # no drop wanted: valve open
+
+
+def test_nominal_table_is_still_valve1s_sweep() -> None:
+    """The data in ecu.calibration came from the offline sweep; it must match the plant as it is now."""
+    from hil.experiments import calibrate
+    from hil.paper import SWEEP_CURRENTS
+
+    swept = calibrate(VALVE1, SWEEP_CURRENTS)
+    table = nominal()
+    assert np.allclose(table.drops, swept.drops, rtol=0, atol=1.0)  # Pa
+    assert table.slope == pytest.approx(swept.slope, rel=1e-9)
 
 
 def test_smc_lpd_printed_is_eq29_as_printed() -> None:

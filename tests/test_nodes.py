@@ -30,7 +30,7 @@ def _lockstep(sc_name: str, controller: str, ticks: int, garbage: bool = False):
     times: dict[str, list[float]] = {}
     try:
         plant = PlantNode(pbus, CODEC, sc)
-        ecu = EcuNode(ebus, CODEC, sc, controller)
+        ecu = EcuNode(ebus, CODEC, sc.channels, controller)
         for k in range(ticks):
             t = k * 0.001
             if garbage and k % 7 == 0:  # foreign IDs, bad CRC, wrong length: counted, never fatal
@@ -64,6 +64,8 @@ def test_frame_rates_three_channels() -> None:
         "ValveCommandB": 100,
         "EcuStatusA": 100,
         "EcuStatusB": 100,
+        "BrakePressureDemand": 100,
+        "BrakePressureDemandNext": 100,
     }
     assert times["PlantPressures"][1] - times["PlantPressures"][0] == pytest.approx(0.001)
     assert times["ValveCommandA"][1] - times["ValveCommandA"][0] == pytest.approx(0.010)
@@ -235,8 +237,24 @@ def _feed(inj: _Injector, events: list, step: Callable[[float], None], period: f
     step(t)
 
 
+class _Demand:
+    """The rig's side for an ECU under test: one good BrakePressureDemand and ...Next pair per period."""
+
+    def __init__(self, bus: can.BusABC, demand_MPa: float = 1.4) -> None:
+        self.inj = [_Injector(bus, "BrakePressureDemand", {"PressureDemand1": demand_MPa, "RigState": 1}, {}),
+                    _Injector(bus, "BrakePressureDemandNext", {"PressureDemandNext1": demand_MPa}, {})]
+
+    @property
+    def sent(self) -> int:
+        return sum(i.sent for i in self.inj)
+
+    def __call__(self) -> None:
+        for i in self.inj:
+            i.good_frame()
+
+
 def _ecu_case(events: list, ecu_bus: can.BusABC, tx: can.BusABC) -> None:  # type: ignore[type-arg]
-    ecu = EcuNode(ecu_bus, CODEC, _SC1, "smc")
+    ecu = EcuNode(ecu_bus, CODEC, _SC1.channels, "smc")
     seen: list = []
     real_step = ecu.ctrls[0].step
 
@@ -247,10 +265,17 @@ def _ecu_case(events: list, ecu_bus: can.BusABC, tx: can.BusABC) -> None:  # typ
     ecu.ctrls[0].step = spy  # type: ignore[method-assign]
     inj = _Injector(tx, "PlantPressures", {"MasterPressure": 3.0, "WheelPressure1": 1.5},
                     {"MasterPressure": 9.9, "WheelPressure1": 9.87})
-    _feed(inj, events, ecu.step, 0.01)
+    demand = _Demand(tx)
+
+    def step(t: float) -> None:
+        demand()
+        ecu.step(t)
+
+    _feed(inj, events, step, 0.01)
     for meas in seen:
         assert meas.pm == pytest.approx(3.0e6) and meas.pw == pytest.approx(1.5e6)
-    assert ecu.stats["rx"] == inj.sent  # every frame was looked at, none was fatal
+        assert meas.pw_ref == pytest.approx(1.4e6)
+    assert ecu.stats["rx"] == inj.sent + demand.sent  # every frame was looked at, none was fatal
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -286,18 +311,20 @@ def test_the_property_is_not_vacuous() -> None:
                   ("step",), ("poison", kind), ("poison", kind), ("step",)]
         hub = SimHub()
         with hub.bus() as ebus, hub.bus() as tx:
-            ecu = EcuNode(ebus, CODEC, _SC1, "smc")
+            ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
             seen: list = []
             real = ecu.ctrls[0].step
             ecu.ctrls[0].step = lambda m, real=real, seen=seen: (seen.append(m), real(m))[1]  # type: ignore[method-assign]
             inj = _Injector(tx, "PlantPressures", {"MasterPressure": 3.0, "WheelPressure1": 1.5},
                             {"MasterPressure": 9.9, "WheelPressure1": 9.87})
+            demand = _Demand(tx)
             for i, ev in enumerate(events):
                 if ev[0] == "good":
                     inj.good_frame()
                 elif ev[0] == "poison":
                     inj.poison_frame(ev[1])
                 else:
+                    demand()
                     ecu.step(i * 0.01)
             assert seen and all(m.pw == pytest.approx(1.5e6) for m in seen), kind
 
@@ -321,7 +348,7 @@ def test_a_stall_of_the_plant_itself_is_not_a_command_timeout() -> None:
     hub = SimHub()
     with hub.bus() as pbus, hub.bus() as ebus:
         plant = PlantNode(pbus, CODEC, _SC1)
-        ecu = EcuNode(ebus, CODEC, _SC1, "smc")
+        ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
         for k in range(100):
             if k % 10 == 0:
                 ecu.step(k * 0.001)

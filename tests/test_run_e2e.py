@@ -56,11 +56,12 @@ def _check_log(out: Path, summary: dict) -> None:
     assert isinstance(db, cantools.database.can.Database)
     ids = {
         db.get_message_by_name(n).frame_id: n
-        for n in ("PlantPressures", "ValveCommandA", "EcuStatusA", "EcuStatusB")
+        for n in ("PlantPressures", "ValveCommandA", "EcuStatusA", "EcuStatusB", "BrakePressureDemand")
     }
     times: dict[str, list[float]] = {n: [] for n in ids.values()}
     wheel: dict[int, list[tuple[float, float]]] = {1: [], 2: [], 3: []}
-    refs: dict[int, list[tuple[float, float]]] = {1: [], 2: [], 3: []}
+    refs: dict[int, list[tuple[float, float]]] = {1: [], 2: [], 3: []}  # the rig's demand
+    running: list[float] = []  # demand frames sent while the scenario ran
     for msg in can.CanutilsLogReader(str(out / "candump.log")):
         name = ids.get(msg.arbitration_id)
         if name is None:
@@ -72,8 +73,10 @@ def _check_log(out: Path, summary: dict) -> None:
         for ch in (1, 2, 3):
             if f"WheelPressure{ch}" in values:
                 wheel[ch].append((msg.timestamp, values[f"WheelPressure{ch}"]))
-            if f"PressureRef{ch}" in values:
-                refs[ch].append((msg.timestamp, values[f"PressureRef{ch}"]))
+            if f"PressureDemand{ch}" in values:
+                refs[ch].append((msg.timestamp, values[f"PressureDemand{ch}"]))
+        if "RigState" in values and values["RigState"] == 1:
+            running.append(msg.timestamp)
 
     def rate(ts: list[float]) -> float:
         return (len(ts) - 1) / (ts[-1] - ts[0])
@@ -81,11 +84,14 @@ def _check_log(out: Path, summary: dict) -> None:
     assert rate(times["PlantPressures"]) == pytest.approx(1000.0, rel=0.02)
     assert rate(times["ValveCommandA"]) == pytest.approx(100.0, rel=0.02)
     assert len(times["PlantPressures"]) >= 0.98 * 6000
+    # the scenario window: first demand frame of the running scenario to one period after the last
+    t0, t1 = running[0], running[-1] + 0.010
+    assert t1 - t0 == pytest.approx(6.0, abs=0.011)
     for ch in (1, 2, 3):
         tw, pw = np.array(wheel[ch]).T
         tr, pr = np.array(refs[ch]).T
         idx = np.searchsorted(tr, tw, side="right") - 1
-        ok = idx >= 0
+        ok = (idx >= 0) & (tw >= t0) & (tw <= t1)
         rmse = float(np.sqrt(np.mean((pw[ok] - pr[idx[ok]]) ** 2)))
         assert rmse <= 0.02, f"channel {ch}: RMSE {rmse:.4f} MPa over CAN"
         assert rmse == pytest.approx(
