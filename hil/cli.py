@@ -16,21 +16,31 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {self.prog}: {message} (see `{self.prog} --help`)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from hil import bench, campaign, paper, runcli
+#: subcommands whose modules load the plant model and the scenarios; imported only when asked for (or for
+#: ``hil --help``), so that `hil ecu` runs without the plant's code: a real ECU knows nothing of the rig.
+OFFLINE = {"paper": "hil.paper", "bench": "hil.bench", "campaign": "hil.campaign"}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or (``command`` given) the bus commands plus that one command's offline module."""
+    import importlib
+
+    from hil import runcli
 
     parser = _Parser(prog="hil", description="Brake-pressure HIL emulator over CAN.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = parser.add_subparsers(dest="command", required=True)
-    paper.add_subparser(sub)
-    bench.add_subparser(sub)
-    campaign.add_subparser(sub)
+    for name, module in OFFLINE.items():
+        if command is None or command == name or command not in runcli.COMMANDS:
+            importlib.import_module(module).add_subparser(sub)
     runcli.add_subparsers(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(command)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

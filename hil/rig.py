@@ -7,7 +7,7 @@ ECU knows nothing of the scenario: it tracks the demand it receives.
 
 The scenario clock. With ``start="ecu"`` (the default of ``hil plant``) the rig waits, physics running with
 the master pressure and the demand held at their first values and ``RigState`` = wait, until the ECU is on
-the bus: the first EcuStatusA its E2E receiver passes. Scenario time 0 is the tick that frame is used, and
+the bus: the first EcuStatusA its E2E receiver passes. Scenario time 0 is the first 10-ms slot after that frame, and
 ``duration`` counts scenario time from there, so plant and ECU started apart, in either order, run the same
 scenario. With ``start="now"`` scenario time 0 is the node's time 0: ``hil run`` uses it, since it hands both
 nodes one start instant itself.
@@ -125,10 +125,11 @@ class PlantNode(_Node):
         """Scenario seconds at the start of the next tick; None while the rig waits for the ECU."""
         if self.start_tick is None:
             return None
-        return (self.plant.ticks - self.start_tick) * self.tick_s
+        return max(0.0, (self.plant.ticks - self.start_tick) * self.tick_s)
 
     def _start_scenario(self, t_s: float, why: str) -> None:
-        k = self._now_tick
+        # scenario time 0 on the next 10-ms slot, so the first demand frame of the run carries t = 0
+        k = -(-self._now_tick // 10) * 10
         self.start_tick = k
         self.plant.master = self.scenario.master.shifted(k * self.tick_s)
         self.rig_state = RIG_RUN
@@ -235,7 +236,7 @@ class PlantNode(_Node):
 
     def _send_demand(self, t_s: float, k: int) -> None:
         """The sequencer's frames: the demand of scenario time at tick ``k`` and its rate (eq 27's look-ahead)."""
-        if self.start_tick is None:
+        if self.start_tick is None or k < self.start_tick:
             t_sc, state = 0.0, RIG_WAIT
             t_next = 0.0
         else:

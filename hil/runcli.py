@@ -23,6 +23,9 @@ from hil.errors import BusError, ConfigError
 
 __all__ = ["add_subparsers"]
 
+#: the subcommands this module and the modules it loads define (hil.cli builds only these for them)
+COMMANDS = frozenset({"run", "plant", "ecu", "record", "bus", "vcan", "check-log", "faults", "soak", "calibrate"})
+
 VCAN_COMMANDS = ("modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0")
 
 
@@ -126,6 +129,7 @@ def add_subparsers(sub: Any) -> None:
     from hil import faultmatrix, soak
 
     faultmatrix.add_subparser(sub)
+    from hil import calibrate; calibrate.add_subparser(sub)  # noqa: E702, I001
     soak.add_subparser(sub)
 
 

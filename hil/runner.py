@@ -31,13 +31,15 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
 from hil import localbus  # noqa: F401  (registers the hil-local interface with python-can)
 from hil.errors import BusError, ConfigError, HilError
-from hil.scenarios import Scenario
+
+if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
+    from hil.scenarios import Scenario
 
 __all__ = [
     "ALL_CONTROLLERS",

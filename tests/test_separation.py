@@ -1,0 +1,172 @@
+"""The rig separates like a real one: bus, recorder, plant (the rig) and ECU launched apart, judged from the log.
+
+Each part is its own `hil` command in its own process, as a user starts them in four terminals; nothing hands
+them a common start instant or a scenario. The rig starts its scenario clock when the ECU is on the bus, so
+either launch order gives the same tracking. Marked realtime and slow (about 12 s per launch order).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import marked_pids
+
+from hil.candump import load_log
+from hil.report import demand_tracking
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [pytest.mark.realtime, pytest.mark.slow]
+
+# Modules the ECU's code path must never load: the scenario, the rig, the plant model and its parameters.
+FORBIDDEN = ("plant", "hil.scenarios", "hil.rig", "hil.lockstep", "hil.experiments", "hil.paper")
+_BLOCKER = (
+    "import sys\n"
+    "class _Block:\n"
+    "    def find_spec(self, name, path=None, target=None):\n"
+    f"        if name in {FORBIDDEN!r} or name.split('.')[0] == 'plant':\n"
+    "            raise ImportError(f'the ECU imported {name}: it must know no scenario and no plant')\n"
+    "        return None\n"
+    "sys.meta_path.insert(0, _Block())\n"
+    "from hil.cli import main\n"
+    "sys.exit(main(sys.argv[1:]))\n"
+)
+
+
+class Parts:
+    """Separately launched `hil` processes; every one is stopped and reaped, whatever happens."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.marker = uuid.uuid4().hex
+        self.env = {**os.environ, "HIL_TEST_MARKER": self.marker, "PYTHONPATH": str(ROOT)}
+        self.procs: dict[str, subprocess.Popen[str]] = {}
+
+    def start(self, name: str, *args: str, python: list[str] | None = None) -> subprocess.Popen[str]:
+        cmd = python or [sys.executable, "-m", "hil.cli"]
+        p = subprocess.Popen([*cmd, *args], cwd=ROOT, env=self.env, text=True, stdout=subprocess.PIPE,
+                             stderr=open(self.tmp / f"{name}.err", "w"))  # noqa: SIM115 - closed with the process
+        self.procs[name] = p
+        return p
+
+    def bus(self) -> str:
+        p = self.start("bus", "bus", "--port", "0")
+        assert p.stdout is not None
+        channel = p.stdout.readline().strip()
+        assert channel.startswith("127.0.0.1:"), channel
+        return channel
+
+    def stop(self, name: str, timeout: float = 10.0) -> tuple[int, str]:
+        p = self.procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+        out, _ = p.communicate(timeout=timeout)
+        return p.returncode, out
+
+    def err(self, name: str) -> str:
+        return (self.tmp / f"{name}.err").read_text()
+
+    def close(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait(5)
+        for pid in marked_pids(self.marker):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _separated(tmp: Path, first: str, ecu_cmd: list[str] | None = None) -> tuple[Path, dict, dict]:
+    parts = Parts(tmp)
+    log_path = tmp / "candump.log"
+    try:
+        ch = parts.bus()
+        bus = ["--bus", "local", "-c", ch]
+        parts.start("recorder", "record", *bus, "--out", str(log_path))
+        time.sleep(0.5)
+        plant = ["plant", *bus, "--scenario", "tracking", "--duration", "6"]
+        ecu = ["ecu", *bus, "--channels", "3", "--controller", "smc-lpd"]
+        order = [("plant", plant, None), ("ecu", ecu, ecu_cmd)]
+        if first == "ecu":
+            order.reverse()
+        for k, (name, args, python) in enumerate(order):
+            parts.start(name, *args, python=python)
+            if k == 0:
+                time.sleep(2.0)
+        p = parts.procs["plant"]
+        deadline = time.monotonic() + 40
+        while p.poll() is None and time.monotonic() < deadline:
+            other = parts.procs["ecu"]
+            assert other.poll() is None, f"the ECU died: {parts.err('ecu')}"
+            time.sleep(0.2)
+        rc = p.wait(timeout=1)
+        plant_out = p.stdout.read() if p.stdout else ""
+        assert rc == 0, f"the rig did not complete its scenario: {parts.err('plant')}"
+        time.sleep(0.3)
+        rc_e, ecu_out = parts.stop("ecu")
+        assert rc_e == 0, parts.err("ecu")
+        rc_r, _ = parts.stop("recorder")
+        assert rc_r == 0, parts.err("recorder")
+        parts.stop("bus")
+        assert "Traceback" not in parts.err("ecu") + parts.err("plant") + parts.err("recorder")
+        return log_path, json.loads(plant_out), json.loads(ecu_out)
+    finally:
+        parts.close()
+        assert marked_pids(parts.marker) == []
+
+
+def _judge(log_path: Path) -> dict:
+    log = load_log(log_path)
+    tracking = demand_tracking(log, 3)
+    assert tracking is not None, "no demand frames with RigState run in the log"
+    t0, t1 = tracking["window_s"]
+    # the whole 6 s scenario ran, and no more (one 10 ms demand slot of scheduling allowance at either end)
+    assert t1 - t0 == pytest.approx(6.0, abs=0.011)
+    for ch, rmse in enumerate(tracking["rmse_MPa_by_channel"], start=1):
+        assert rmse <= 0.015, f"channel {ch}: WheelPressure{ch} vs PressureDemand{ch} RMSE {rmse:.4f} MPa"
+    for name, hz in (("PlantPressures", 1000.0), ("ValveCommandA", 100.0), ("BrakePressureDemand", 100.0)):
+        ts = log.messages(name)
+        sel = ts[(ts >= t0) & (ts <= t1)]
+        rate = (sel.size - 1) / (sel[-1] - sel[0])
+        assert rate == pytest.approx(hz, rel=0.02), f"{name} at {rate:.1f} Hz in the scenario window"
+    # the ECU echoed the demand it tracked: PressureRef1 is the demand of the newest or the previous demand
+    # period (frames of unrelated phase), half a period ahead: within 20 kPa on the steepest part (1.57 MPa/s)
+    tr, ref = log.series("PressureRef1")
+    td, dem = log.series("PressureDemand1")
+    sel = (tr >= t0 + 0.05) & (tr <= t1)
+    idx = np.searchsorted(td, tr[sel], side="right") - 1
+    assert np.max(np.abs(ref[sel] - dem[idx])) <= 0.020 + 1e-9
+    assert np.mean(np.abs(ref[sel] - dem[idx])) <= 0.005
+    return tracking
+
+
+@pytest.mark.parametrize("first", ["plant", "ecu"])
+def test_separated_launch_tracks_in_either_order(tmp_path: Path, first: str) -> None:
+    log_path, plant, ecu = _separated(tmp_path, first)
+    tracking = _judge(log_path)
+    assert plant["scenario"]["completed"] and plant["scenario"]["started"]
+    assert ecu["safety"]["table"].startswith("nominal")  # no --table: it says so in its summary
+    print(f"{first} first: RMSE by channel {tracking['rmse_MPa_by_channel']} MPa over {tracking['span_s']} s")
+
+
+def test_the_ecu_code_path_reads_no_scenario_and_no_plant(tmp_path: Path) -> None:
+    """`hil ecu` with every plant/scenario module made unimportable still tracks: it learns all from the bus."""
+    log_path, _, ecu = _separated(tmp_path, "plant", ecu_cmd=[sys.executable, "-c", _BLOCKER])
+    assert ecu["safety"]["state"] == 2  # safe at the end: the rig stopped sending
+    assert ecu["e2e"]["BrakePressureDemand"]["counts"]["OK"] >= 590
+    _judge(log_path)
+
+
+def test_the_import_blocker_can_fail(tmp_path: Path) -> None:
+    """The blocker above is not vacuous: the rig's own command dies under it."""
+    res = subprocess.run([sys.executable, "-c", _BLOCKER, "plant", "--list-scenarios"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=30,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert res.returncode != 0 and "must know no scenario" in res.stderr
