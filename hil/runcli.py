@@ -124,6 +124,8 @@ def add_subparsers(sub: Any) -> None:
     p = sub.add_parser("check-log", help="read a candump -L log: frames, E2E failures, lost frames, unknown IDs")
     p.add_argument("log", help="candump -L log file")
     p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc)")
+    p.add_argument("--channels", type=int,
+                   help="channels to judge tracking on (default: those the rig sent a non-zero demand for)")
     p.set_defaults(func=cmd_check_log)
 
     from hil import faultmatrix, soak
@@ -592,5 +594,17 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         "unknown_ids": [hex(i) for i in log.unknown_ids],
         "error_frames": len(log.error_frames),
     }
+    from hil.report import demand_tracking
+
+    channels = args.channels
+    if channels is None:
+        channels = 1
+        if log.counts().get("BrakePressureDemand"):
+            for ch in range(1, MAX_CHANNELS + 1):
+                if (log.series(f"PressureDemand{ch}")[1] > 0).any():
+                    channels = ch
+    if not 1 <= channels <= MAX_CHANNELS:
+        raise ConfigError(f"--channels {channels}: give 1..{MAX_CHANNELS}")
+    out["tracking"] = demand_tracking(log, channels)  # None: the log has no running scenario's demand
     print(json.dumps(out, indent=2))
     return 0
