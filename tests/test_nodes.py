@@ -358,3 +358,28 @@ def test_a_stall_of_the_plant_itself_is_not_a_command_timeout() -> None:
             ecu.step(k * 0.001)
         plant.step(0.140)
         assert not any(plant.timed_out) and plant.stats["timeouts"] == 0
+
+
+def test_demand_loss_is_a_safe_state_and_the_ecu_resumes() -> None:
+    """A demand that stops is handled as lost sensors: 0 mA, EcuFaults bit 4, then back on valid frames."""
+    from hil.nodes import FAULT_DEMAND_LOST, STATE_RUN, STATE_SAFE
+
+    hub = SimHub()
+    with hub.bus() as ebus, hub.bus() as tx:
+        ecu = EcuNode(ebus, CODEC, 1, "smc")
+        pp = _Injector(tx, "PlantPressures", {"MasterPressure": 3.0, "WheelPressure1": 1.0}, {})
+        demand = _Demand(tx, 0.8)  # below the wheel pressure: the law must close the valve (current > 0)
+        states, currents = [], []
+        for period in range(30):
+            for _ in range(10):
+                pp.good_frame()
+            if not 10 <= period < 15:  # the rig's demand stops for five periods
+                demand()
+            ecu.step(period * 0.01)
+            states.append(ecu.state)
+            currents.append(ecu.commands[0].current)
+        assert states[9] == STATE_RUN and currents[9] > 0.0
+        assert STATE_SAFE in states[10:16] and ecu.faults_seen & FAULT_DEMAND_LOST
+        safe = [i for i, s in enumerate(states) if s == STATE_SAFE]
+        assert all(currents[i] == 0.0 for i in safe)
+        assert states[-1] == STATE_RUN and ecu.stats["resumptions"] == 1 and ecu.stats["demand_safe_entries"] == 1
