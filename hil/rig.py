@@ -41,6 +41,7 @@ DEMAND_PERIOD = 0.010  #: BrakePressureDemand(Next) cycle [s]; Next carries the 
 
 RIG_WAIT, RIG_RUN, RIG_END = 0, 1, 2  #: RigState values (BrakePressureDemand)
 START_MODES = ("ecu", "now")
+START_SETTLE_S = 0.2  #: with start="ecu", scenario time 0 is never earlier than this in node time [s]
 
 SensorHook = Callable[[float, list[float]], list[float]]
 """``hook(t_s, [master, wheel1, ...] in MPa) -> readings``: a plant-side sensor fault (hil.faults)."""
@@ -128,8 +129,12 @@ class PlantNode(_Node):
         return max(0.0, (self.plant.ticks - self.start_tick) * self.tick_s)
 
     def _start_scenario(self, t_s: float, why: str) -> None:
-        # scenario time 0 on the next 10-ms slot, so the first demand frame of the run carries t = 0
-        k = -(-self._now_tick // 10) * 10
+        # scenario time 0 on the next 10-ms slot, so the first demand frame of the run carries t = 0, and not
+        # before the rig's own loop has settled: its first tens of milliseconds run late (first calls, page
+        # faults), measured to bunch the first three demand frames of a rig started after the ECU.
+        k = max(-(-self._now_tick // 10) * 10, int(round(START_SETTLE_S / self.tick_s)))
+        if self.start_tick is None and k > self._now_tick:
+            why += f" (clock starts at node time {k * self.tick_s:.3f} s, after the rig's start-up)"
         self.start_tick = k
         self.plant.master = self.scenario.master.shifted(k * self.tick_s)
         self.rig_state = RIG_RUN

@@ -31,4 +31,4 @@ def test_readme_hil_command_lines_parse() -> None:
     assert len(lines) >= 4
     parser = build_parser()
     for line in lines:
-        parser.parse_args(shlex.split(line)[1:])
+        parser.parse_args(shlex.split(line, comments=True)[1:])

@@ -127,8 +127,9 @@ def _judge(log_path: Path) -> dict:
     tracking = demand_tracking(log, 3)
     assert tracking is not None, "no demand frames with RigState run in the log"
     t0, t1 = tracking["window_s"]
-    # the whole 6 s scenario ran, and no more (one 10 ms demand slot of scheduling allowance at either end)
-    assert t1 - t0 == pytest.approx(6.0, abs=0.011)
+    # the whole 6 s scenario ran, and no more (5 ms of scheduling allowance: bunched frames at the start
+    # of a rig launched after the ECU showed up here as a 15-33 ms short window)
+    assert t1 - t0 == pytest.approx(6.0, abs=0.005)
     for ch, rmse in enumerate(tracking["rmse_MPa_by_channel"], start=1):
         assert rmse <= 0.015, f"channel {ch}: WheelPressure{ch} vs PressureDemand{ch} RMSE {rmse:.4f} MPa"
     for name, hz in (("PlantPressures", 1000.0), ("ValveCommandA", 100.0), ("BrakePressureDemand", 100.0)):
