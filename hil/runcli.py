@@ -248,8 +248,13 @@ def _spec(args: argparse.Namespace, may_start_broker: bool) -> Any:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil.runner import run
+    from hil.runner import run, sigterm_as_interrupt
 
+    with sigterm_as_interrupt():  # SIGTERM anywhere in the run, analysis included, ends it as Ctrl-C does
+        return _cmd_run(args, run)
+
+
+def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     controllers = _controller(args.controller, allow_all=True)
     sc = _scenario(args)
     duration = _duration(args.duration, sc.duration)
@@ -276,6 +281,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         params=params,
     )
     for name, entry in summary["controllers"].items():
+        if "rmse_MPa" not in entry:
+            print(f"{name}: {entry.get('status')}: no readable log")
+            continue
         rates = entry.get("rates_hz", {})
         by_ch = ", ".join(f"{v:.4f}" for v in entry["rmse_MPa_by_channel"])
         print(
@@ -298,8 +306,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             inj = entry.get("injections", {})
             print(f"{name}: {inj.get('events', 0)} of {len(faults.expanded())} scheduled fault event(s) injected "
                   f"({inj.get('records', 0)} records in faults.jsonl)")
+    from hil.verdict import EXIT_CODES
+
+    status = summary.get("status", "failed")
+    print(f"run {status}" + (":" if summary.get("problems") else ""), file=sys.stderr if status != "ok" else sys.stdout)
+    for problem in summary.get("problems", []):
+        print(f"  - {problem}", file=sys.stderr)
     print(f"wrote {Path(args.out) / 'summary.json'}")
-    return 0
+    return EXIT_CODES.get(status, 3)
 
 
 def _params(args: argparse.Namespace, controllers: list[str]) -> dict[str, float]:

@@ -591,6 +591,7 @@ def run_realtime(
     killed_reports: dict[str, int] = {"plant": 0, "ecu": 0}
     runner_log = InjectionLog(out_dir / "faults.runner.jsonl" if schedule.restarts() else None)
     rss: dict[str, dict[str, int | None]] = {}
+    problems: list[str] = []  #: what went wrong with the run's processes (the verdict reads it)
 
     def wait_for(kind: str, roles: set[str], timeout: float) -> None:
         deadline = time.monotonic() + timeout
@@ -716,21 +717,38 @@ def run_realtime(
                       sample_rss if opts.soak else None, opts.rss_warmup_s)
     except KeyboardInterrupt:
         interrupted = True
+    except HilError as err:
+        problems.append(str(err))
     finally:
         stop.set()
         go.set()
         try:
-            if not errors and "recorder" in pids:
+            if "recorder" in pids:
                 wait_for("done", {"recorder"}, 10.0)
-        except (BusError, KeyboardInterrupt):
-            pass
+        except BusError as err:
+            problems.append(f"recorder: {err}")
+        except KeyboardInterrupt:
+            interrupted = True
         broker_stop.set()
         try:
-            if spec.start_broker and "broker" in pids and not errors:
+            if spec.start_broker and "broker" in pids:
                 wait_for("done", {"broker"}, 5.0)
-        except (BusError, KeyboardInterrupt):
-            pass
+        except BusError as err:
+            problems.append(f"broker: {err}")
+        except KeyboardInterrupt:
+            interrupted = True
         notes = _reap(procs)
+        for p in procs:
+            # a node killed on purpose by a restart fault is renamed "<role>-killed"; every other child must
+            # have ended by itself with status 0
+            if p.name.endswith("-killed"):
+                continue
+            if p.exitcode not in (0, None):
+                problems.append(f"the {p.name} process (pid {p.pid}) ended with status {p.exitcode}")
+        problems.extend(f"had to be stopped by force: {n}" for n in notes)
+        for role in ("plant", "ecu"):
+            if role in active and role not in results and not interrupted:
+                problems.append(f"the {role} process reported no result")
         q.close()
         q.join_thread()
         runner_log.close()
@@ -748,6 +766,7 @@ def run_realtime(
         "bus": bus_info,
         "recorder": results.get("recorder", {}),
         "cleanup": notes,
+        "problems": problems,
         "nodes": reports,
         "injections": _read_fault_log(out_dir),
     }
@@ -865,17 +884,55 @@ def _noop(_: int) -> None:
     return None
 
 
-def _interrupted_summary(out: Path, summary: dict[str, Any], run_dir: Path) -> None:
-    """On Ctrl-C: say so in summary.json and count what the log kept (no analysis, no plot: be quick)."""
-    log = run_dir / "candump.log"
-    lines = 0
-    if log.exists():
-        with open(log, "rb") as fh:
-            lines = sum(1 for _ in fh)
-    summary["interrupted"] = True
-    summary["log"] = str(log)
-    summary["frames_in_log"] = lines
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+#: what a run writes into its output folder; a new run removes these first, so a folder never mixes two runs
+RUN_OUTPUTS = ("summary.json", "candump.log", "report.png", "events.jsonl", "faults.jsonl")
+
+
+def _clear_outputs(out: Path, controllers: list[str]) -> list[str]:
+    """Remove what an earlier run left in ``out`` (its files and its per-controller folders); returns them."""
+    removed = []
+    for d in [out, *[out / c for c in sorted({*ALL_CONTROLLERS, *controllers})]]:
+        if not d.is_dir():
+            continue
+        for name in RUN_OUTPUTS:
+            f = d / name
+            if f.exists() or f.is_symlink():
+                f.unlink()
+                removed.append(str(f))
+        for f in d.glob("faults.*.jsonl"):
+            f.unlink()
+            removed.append(str(f))
+        if d != out and not any(d.iterdir()):
+            d.rmdir()  # only when empty: a user's own files are never deleted
+    return removed
+
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    """summary.json, atomically (temp file + rename): a reader sees the old file or the whole new one."""
+    from hil.errors import ConfigError as _CE
+
+    tmp = out / ".summary.json.tmp"
+    try:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, out / "summary.json")
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise _CE(f"{out / 'summary.json'}: cannot write the summary ({err.strerror or err}); "
+                  "free space or choose another --out") from err
+
+
+def _safe_analyse(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], mode: str,
+                  dbc: str | None) -> tuple[dict[str, Any] | None, list[str]]:
+    """_analyse_job, but a log that cannot be read or a plot that cannot be written is a problem, not a crash."""
+    from hil.errors import LogError
+
+    try:
+        _, entry, _ = _analyse_job(sc, name, run_dir, info, mode, dbc)
+        return entry, []
+    except LogError as err:
+        return None, [f"{run_dir / 'candump.log'}: {err}"]
+    except OSError as err:
+        return None, [f"{run_dir}: cannot write the run's outputs ({err.strerror or err})"]
 
 
 def run(
@@ -914,8 +971,13 @@ def run(
     if table is None and any(c not in TABLE_FREE_CONTROLLERS for c in controllers):
         table = make_table()
         table_source = "nominal (packaged valve-1 table)"
+    from hil import verdict
+
     out.mkdir(parents=True, exist_ok=True)
+    cleared = _clear_outputs(out, controllers)
     summary: dict[str, Any] = {
+        "status": "running",
+        "problems": [],
         "duration_s": duration,
         "scenario": sc.name,
         "seed": sc.seed,
@@ -925,50 +987,81 @@ def run(
         "params": params or {},
         "controllers": {},
     }
+    if cleared:
+        summary["cleared_from_earlier_run"] = len(cleared)
     if dbc_path is not None:
         summary["dbc"] = dbc_path
     if faults is not None:
         summary["faults"] = {"source": faults.source, "schedule": faults.to_json()}
+    write_summary(out, summary)  # a run that dies from here on leaves a summary that says "running"
     wall0 = time.perf_counter()
     jobs = [(sc, name, out / name if len(controllers) > 1 else out, table, duration, summary["mode"], opts)
             for name in controllers]
-    if lockstep and len(jobs) > 1 and (os.cpu_count() or 1) > 1:
-        # independent simulated-time runs: one per core (fork: nothing to re-import, no threads to copy)
-        import concurrent.futures
-        import multiprocessing
+    statuses: list[str] = []
+    sim_wall = 0.0
 
-        ctx = multiprocessing.get_context("fork")
-        with concurrent.futures.ProcessPoolExecutor(min(len(jobs), os.cpu_count() or 1), mp_context=ctx) as pool:
-            list(pool.map(_noop, range(len(jobs))))  # start the workers before the clock
-            sim0 = time.perf_counter()
-            infos = list(pool.map(_lockstep_sim, jobs))
-            sim_wall = time.perf_counter() - sim0
-            results = list(pool.map(_analyse_job, *zip(*[(j[0], j[1], j[2], i, j[5], dbc_path)
-                                                         for j, i in zip(jobs, infos)])))
-    elif lockstep:
-        sim0 = time.perf_counter()
-        infos = [_lockstep_sim(j) for j in jobs]
-        sim_wall = time.perf_counter() - sim0
-        results = [_analyse_job(j[0], j[1], j[2], i, j[5], dbc_path) for j, i in zip(jobs, infos)]
-    else:
-        assert spec is not None
-        results = []
-        for sc_, name, run_dir, table_, dur, mode, opts_ in jobs:
-            try:
-                info = run_realtime(sc_, name, run_dir, spec, table_, dur, progress, options=opts_)
-            except KeyboardInterrupt:
-                _interrupted_summary(out, summary, run_dir)
-                raise
-            results.append(_analyse_job(sc_, name, run_dir, info, mode, dbc_path))
-    for name, entry, info in results:
-        summary["controllers"][name] = entry
-        summary["timing"] = info["timing"]
-        summary["pids"] = info["pids"]
-        summary["bus"] = info["bus"]
-        summary["nodes"] = entry["nodes"]
+    def record(name: str, entry: dict[str, Any] | None, info: dict[str, Any], extra: list[str]) -> None:
+        status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
+                                                  duration, faults is not None and bool(faults.faults))
+        block = dict(entry) if entry is not None else {}
+        block.update(status=status, problems=problems)
+        if skipped:
+            block["checks_left_out"] = skipped
+        summary["controllers"][name] = block
+        summary["problems"].extend(f"{name}: {p}" for p in problems)
+        statuses.append(status)
+        summary["timing"] = info.get("timing")
+        summary["pids"] = info.get("pids")
+        summary["bus"] = info.get("bus")
+        if entry is not None:
+            summary["nodes"] = entry["nodes"]
         if info.get("cleanup"):
             summary.setdefault("cleanup", []).extend(info["cleanup"])
-    if lockstep:
+
+    try:
+        if lockstep and len(jobs) > 1 and (os.cpu_count() or 1) > 1:
+            # independent simulated-time runs: one per core (fork: nothing to re-import, no threads to copy)
+            import concurrent.futures
+            import multiprocessing
+
+            ctx = multiprocessing.get_context("fork")
+            with concurrent.futures.ProcessPoolExecutor(min(len(jobs), os.cpu_count() or 1),
+                                                        mp_context=ctx) as pool:
+                list(pool.map(_noop, range(len(jobs))))  # start the workers before the clock
+                sim0 = time.perf_counter()
+                infos = list(pool.map(_lockstep_sim, jobs))
+                sim_wall = time.perf_counter() - sim0
+                analysed = list(pool.map(_safe_analyse, *zip(*[(j[0], j[1], j[2], i, j[5], dbc_path)
+                                                               for j, i in zip(jobs, infos)])))
+            for j, info, (entry, extra) in zip(jobs, infos, analysed):
+                record(j[1], entry, info, extra)
+        elif lockstep:
+            for j in jobs:
+                sim0 = time.perf_counter()
+                info = _lockstep_sim(j)
+                sim_wall += time.perf_counter() - sim0
+                entry, extra = _safe_analyse(j[0], j[1], j[2], info, j[5], dbc_path)
+                record(j[1], entry, info, extra)
+        else:
+            assert spec is not None
+            for sc_, name, run_dir, table_, dur, mode, opts_ in jobs:
+                info = run_realtime(sc_, name, run_dir, spec, table_, dur, progress, options=opts_)
+                entry, extra = _safe_analyse(sc_, name, run_dir, info, mode, dbc_path)
+                record(name, entry, info, extra)
+                if statuses[-1] == "failed":
+                    left = [j[1] for j in jobs[len(statuses):]]
+                    if left:
+                        summary["problems"].append(f"not run after {name} failed: {', '.join(left)}")
+                    break
+    except KeyboardInterrupt:
+        summary["status"] = "interrupted"
+        summary["problems"].append(f"interrupted after {len(statuses)} of {len(jobs)} controller run(s); "
+                                   "the finished ones are kept above")
+        summary["interrupted"] = True
+        write_summary(out, summary)
+        raise
+    summary["status"] = verdict.worst(statuses)
+    if lockstep and sim_wall > 0:
         wall = time.perf_counter() - wall0
         simulated = duration * len(controllers)
         summary["lockstep"] = {
@@ -977,5 +1070,5 @@ def run(
             "x_realtime": round(simulated / sim_wall, 1),  # plant, ECU, bus, codec and log writing
             "wall_s_with_analysis": round(wall, 3),  # + reading the logs back and drawing the reports
         }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_summary(out, summary)
     return summary

@@ -1,0 +1,171 @@
+"""A run never lies: every run ends with a verdict that follows what it saw, and a folder never mixes two runs.
+
+The real-process cases are marked realtime and slow: a recorder killed mid-run, a runner killed mid-run over
+an older run's folder, a run ended by SIGTERM.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from support import marked_pids
+
+from hil.verdict import EXIT_CODES, judge, worst
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _entry(**changes: object) -> dict:
+    entry = {
+        "frames": {"PlantPressures": 4000, "ValveCommandA": 400},
+        "rates_hz": {"PlantPressures": 1000.0, "ValveCommandA": 100.0, "BrakePressureDemand": 100.0},
+        "max_gap_ms": {"PlantPressures": 1.2},
+        "log_span_s": 4.0,
+        "tracking": {"span_s": 4.0},
+        "unknown_ids": [],
+        "bad_frames": 0,
+        "nodes": {"ecu": {"e2e": {"PlantPressures": {"counts": {"OK": 3990}}}, "safety": {"safe_entries": 0}}},
+    }
+    entry.update(changes)
+    return entry
+
+
+REALTIME = {"timing": {"mode": "realtime", "plant": {"ticks": 4000, "overruns": 0}},
+            "bus": {"broker": {"frames_dropped": 0, "clients_total": 3}}}
+
+
+def test_a_clean_run_is_ok() -> None:
+    assert judge(_entry(), REALTIME, 4.0, faults=False)[:2] == ("ok", [])
+
+
+@pytest.mark.parametrize(
+    ("changes", "info", "status", "words"),
+    [
+        ({"frames": {"PlantPressures": 2483}, "log_span_s": 2.5}, {}, "failed", "2483 of the 4000"),
+        ({"frames": {"PlantPressures": 3900}}, {}, "degraded", "3900 of the 4000"),
+        ({"max_gap_ms": {"PlantPressures": 12.0}}, {}, "degraded", "12.0 ms gap"),
+        ({"rates_hz": {"PlantPressures": 615.0, "ValveCommandA": 100.0, "BrakePressureDemand": 100.0}}, {},
+         "degraded", "615.0 Hz"),
+        ({"unknown_ids": ["0x7ff"]}, {}, "degraded", "foreign senders"),
+        ({}, {"problems": ["the recorder process (pid 1) ended with status -9"]}, "failed", "recorder"),
+        ({}, {"bus": {"broker": {"clients_total": 5}}}, "degraded", "someone else"),
+        ({}, {"timing": {"mode": "realtime", "plant": {"ticks": 4000, "overruns": 1630}}}, "degraded", "1630"),
+    ],
+)
+def test_what_the_run_saw_sets_the_verdict(changes: dict, info: dict, status: str, words: str) -> None:
+    got, problems, _ = judge(_entry(**changes), {**REALTIME, **info}, 4.0, faults=False)
+    assert got == status and any(words in p for p in problems), problems
+
+
+def test_an_unreadable_log_fails_and_statuses_order() -> None:
+    assert judge(None, {}, 4.0, faults=False)[0] == "failed"
+    assert worst(["ok", "degraded", "ok"]) == "degraded" and worst(["degraded", "failed"]) == "failed"
+    assert EXIT_CODES["ok"] == 0 and len(set(EXIT_CODES.values())) == 4 and 2 not in EXIT_CODES.values()
+
+
+def _env(marker: str) -> dict:
+    return {**os.environ, "HIL_TEST_MARKER": marker, "PYTHONPATH": str(ROOT)}
+
+
+def _children_holding(path: Path, marker: str) -> list[int]:
+    """PIDs of the marked processes that have ``path`` open (the recorder has the log open)."""
+    found = []
+    for pid in marked_pids(marker):
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+            if any(os.readlink(f"/proc/{pid}/fd/{fd}") == str(path) for fd in fds):
+                found.append(pid)
+        except OSError:
+            continue
+    return found
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_a_dead_recorder_fails_the_run(tmp_path: Path) -> None:
+    marker = uuid.uuid4().hex
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "hil.cli", "run", "--duration", "4", "--out", str(out), "--no-progress"]
+    p = subprocess.Popen(cmd, cwd=ROOT, env=_env(marker), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        log = (out / "candump.log").resolve()
+        deadline = time.monotonic() + 30
+        rec: list[int] = []
+        while time.monotonic() < deadline and not rec:
+            time.sleep(0.1)
+            rec = _children_holding(log, marker) if log.exists() else []
+        assert rec, "no recorder process found"
+        time.sleep(3.0)
+        os.kill(rec[0], signal.SIGKILL)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        for pid in marked_pids(marker):
+            os.kill(pid, signal.SIGKILL)
+    summary = json.loads((out / "summary.json").read_text())
+    assert p.returncode == EXIT_CODES["failed"], err
+    assert summary["status"] == "failed"
+    assert any("recorder" in x for x in summary["problems"]), summary["problems"]
+    assert "run failed" in err
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_a_folder_never_mixes_two_runs(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    env = _env(uuid.uuid4().hex)
+    first = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--lockstep", "--duration", "1", "--seed", "7",
+                            "--out", str(out), "--no-progress"], cwd=ROOT, env=env, capture_output=True, text=True,
+                           timeout=120)
+    assert first.returncode == 0, first.stderr
+    assert (out / "report.png").exists() and (out / "events.jsonl").exists()
+    marker = uuid.uuid4().hex
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--duration", "4", "--seed", "8", "--out", str(out),
+                          "--no-progress"], cwd=ROOT, env=_env(marker), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (out / "candump.log").exists():
+            time.sleep(0.1)
+        time.sleep(1.0)
+        p.kill()  # the runner dies outright: it cannot tidy anything
+        p.wait(10)
+    finally:
+        for pid in marked_pids(marker):
+            os.kill(pid, signal.SIGKILL)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["seed"] == 8 and summary["status"] == "running"  # says it never finished, not seed 7's result
+    assert not (out / "report.png").exists() and not (out / "events.jsonl").exists()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_sigterm_gives_an_interrupted_verdict(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    marker = uuid.uuid4().hex
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--duration", "4", "--out", str(out),
+                          "--no-progress"], cwd=ROOT, env=_env(marker), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (out / "candump.log").exists():
+            time.sleep(0.1)
+        time.sleep(1.5)
+        p.send_signal(signal.SIGTERM)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err
+    assert marked_pids(marker) == []
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["interrupted"] is True
