@@ -64,7 +64,7 @@ from hil.nodes import (
 )
 
 __all__ = ["CalibrateNode", "CalibrationAborted", "DEFAULT_CURRENTS_MA", "SweepPoint", "add_subparser",
-           "cmd_calibrate", "fit_channels", "write_table"]
+           "check_settings", "cmd_calibrate", "fit_channels", "write_table"]
 
 #: The default sweep [mA], highest first. On the emulated valves at a 4 MPa master the drops are valve 1
 #: 3.32..0.56 MPa, valve 2 (1.688 mm sphere) 2.94..0.50 MPa, valve 3 (Ki 14.8 N/A) 3.83..0.80 MPa: all inside
@@ -144,25 +144,8 @@ class CalibrateNode(_Node):
         limits: plausibility.Limits = plausibility.DEFAULT_LIMITS,
         progress: Callable[[str], None] | None = None,
     ) -> None:
-        n = int(channels)
-        if not 1 <= n <= 4:
-            raise ConfigError(f"--channels {channels}: the DBC carries 1..4 channels, e.g. --channels 2")
-        cur = sorted({float(c) for c in currents_mA}, reverse=True)
-        if len(cur) < 2:
-            raise ConfigError("--currents: give at least two different currents, e.g. --currents 230 190 150 110")
-        for c in cur:
-            if not (math.isfinite(c) and 0.0 < c <= _I_MAX_MA):
-                raise ConfigError(f"--currents: {c:g} mA is outside 0..{_I_MAX_MA} mA (the DBC's CoilCurrentCmd)")
-        window = 3 * self.SETTLE_BLOCK_S
-        if not (math.isfinite(min_hold_s) and min_hold_s >= window - 1e-9):
-            raise ConfigError(f"--min-hold {min_hold_s:g} s: at least {window:g} s, the settling window")
-        if not (math.isfinite(max_hold_s) and max_hold_s >= min_hold_s):
-            raise ConfigError(f"--hold {max_hold_s:g} s: at least the minimum hold ({min_hold_s:g} s)")
-        if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
-            raise ConfigError(f"--ramp {ramp_s:g} s must be >= 0")
-        for name, v in (("--timeout", data_timeout_s), ("--master-timeout", master_timeout_s)):
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} {v:g} must be a positive number of seconds")
+        n, cur = check_settings(channels, currents_mA, min_hold_s, max_hold_s, ramp_s, data_timeout_s,
+                                master_timeout_s)
         consumed = {
             "PlantPressures": (self.PERIOD, 0.0),
             "AmbientTemperature": (0.100, 0.050),
@@ -198,7 +181,6 @@ class CalibrateNode(_Node):
                                                                                / self.PERIOD)))
         self._t0: float | None = None
         self._t_data: float | None = None
-        self._t_master: float | None = None
         self._empty = 0
         self._index = 0  # point being ramped to / held
         self._ramp_from = cur[0]
@@ -324,8 +306,8 @@ class CalibrateNode(_Node):
                 self.faults |= FAULT_SENSOR_TIMEOUT
                 self._abort(t_s, BusError(
                     f"no valid PlantPressures within {self.data_timeout_s:g} s (E2E state "
-                    f"{self._pp.state.value}, {self.stats['rx']} frames received): is the plant on this bus "
-                    "(`hil plant --scenario calibration` with the same bus options, or the rig powered)?"))
+                    f"{self._pp.state.value}, {self.stats['rx']} frames received); start the plant on this bus "
+                    "(`hil plant --scenario calibration` with the same bus options) or power the rig"))
             return
         self._empty = 0 if period.n else self._empty + 1
         if self._pp.state is not SmState.VALID:
@@ -356,7 +338,6 @@ class CalibrateNode(_Node):
             lo = min(p.pm_min for p in win)
             hi = max(p.pm_max for p in win)
             if lo > self.MASTER_MIN and hi - lo < self.MASTER_BAND:
-                self._t_master = t_s
                 pm = sum(p.pm_sum for p in win) / sum(p.n for p in win)
                 self._say(f"master pressure steady at {pm / MPA:.3f} MPa after {t_s - self._t0:.2f} s "  # type: ignore[operator]
                           f"(samples of the last {self.MASTER_WINDOW_S:g} s within {(hi - lo) / 1e3:.1f} kPa)")
@@ -464,6 +445,31 @@ class CalibrateNode(_Node):
         return round(float(np.mean(self.temperatures)), 3) if self.temperatures else None
 
 
+def check_settings(channels: int, currents_mA: Sequence[float], min_hold_s: float, max_hold_s: float,
+                   ramp_s: float, data_timeout_s: float, master_timeout_s: float) -> tuple[int, list[float]]:
+    """Check a sweep's settings (ConfigError naming the option); returns (channels, currents descending)."""
+    n = int(channels)
+    if not 1 <= n <= 4:
+        raise ConfigError(f"--channels {channels}: the DBC carries 1..4 channels, e.g. --channels 2")
+    cur = sorted({float(c) for c in currents_mA}, reverse=True)
+    for c in cur:
+        if not (math.isfinite(c) and 0.0 < c <= _I_MAX_MA):
+            raise ConfigError(f"--currents: {c:g} mA is outside 0..{_I_MAX_MA} mA (the DBC's CoilCurrentCmd)")
+    if len(cur) < 2:
+        raise ConfigError("--currents: give at least two different currents, e.g. --currents 230 190 150 110")
+    window = 3 * CalibrateNode.SETTLE_BLOCK_S
+    if not (math.isfinite(min_hold_s) and min_hold_s >= window - 1e-9):
+        raise ConfigError(f"--min-hold {min_hold_s:g} s: at least {window:g} s, the settling window")
+    if not (math.isfinite(max_hold_s) and max_hold_s >= min_hold_s):
+        raise ConfigError(f"--hold {max_hold_s:g} s: at least the minimum hold ({min_hold_s:g} s)")
+    if not (math.isfinite(ramp_s) and ramp_s >= 0.0):
+        raise ConfigError(f"--ramp {ramp_s:g} s must be >= 0")
+    for name, v in (("--timeout", data_timeout_s), ("--master-timeout", master_timeout_s)):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{name} {v:g} must be a positive number of seconds")
+    return n, cur
+
+
 def _exclusion(drop: float, pm: float, margin: float) -> str | None:
     """Why a drop [Pa] at master pm [Pa] says nothing about eq (21), or None if it is usable."""
     if drop <= margin:
@@ -542,7 +548,10 @@ def write_table(path: str | os.PathLike[str], fits: list[dict[str, Any]], node: 
     }
     try:
         save_table(tmp, entries, node.temperature_C, **meta)
-        load_table(tmp)  # what `hil ecu --table` will do: refuse to leave a file it would not load
+        try:
+            load_table(tmp)  # what `hil ecu --table` will do: leave no file it would refuse
+        except ConfigError as err:
+            raise ConfigError(f"nothing written to {target}: the fitted table would not load ({err})") from None
         os.replace(tmp, target)
     except OSError as err:
         raise ConfigError(f"--out {target}: cannot write the table ({err.strerror or err})") from err
@@ -621,6 +630,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from hil.runner import ECU_PERIOD, open_bus, sigterm_as_interrupt
 
     out = _check_out(args.out)
+    _, currents = check_settings(args.channels, _currents(args.currents), args.min_hold, args.hold, args.ramp,
+                                 args.timeout, args.master_timeout)
     dbc = _dbc(args)
     codec = Codec(load_database(dbc))
     spec = _spec(args, may_start_broker=False)
@@ -629,7 +640,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"calibrate: {text}", file=sys.stderr, flush=True)
 
     with sigterm_as_interrupt(), open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
-        node = CalibrateNode(bus, codec, args.channels, _currents(args.currents), min_hold_s=args.min_hold,
+        node = CalibrateNode(bus, codec, args.channels, currents, min_hold_s=args.min_hold,
                              max_hold_s=args.hold, ramp_s=args.ramp, data_timeout_s=args.timeout,
                              master_timeout_s=args.master_timeout, progress=say)
         say(f"{args.channels} channel(s), currents {', '.join(f'{c:g}' for c in node.currents_mA)} mA; on "
@@ -641,8 +652,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             if node.phase not in ("stop", "done") or node.error is not None:
                 node.abort(node.t, CalibrationAborted(
-                    f"interrupted at {node._where() if node.phase != 'wait_data' else 'the start'}; "
-                    f"nothing written to {out}"))
+                    f"interrupted at {node._where() if node.phase != 'wait_data' else 'the start'}"))
             t = node.t
             try:  # the off commands, so the valves are not left energised until the plant's timeout
                 while node.phase != "done":
@@ -652,11 +662,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             except KeyboardInterrupt:
                 pass
         if node.error is not None:
-            err = node.error
-            if "nothing written" not in str(err):
-                err = type(err)(f"{err}; nothing written to {out}")
-            raise err
-        fits = fit_channels(node.points, node.n)
+            raise type(node.error)(f"calibration aborted, nothing written to {out}: {node.error}")
+        try:
+            fits = fit_channels(node.points, node.n)
+        except ConfigError as err:
+            raise ConfigError(f"nothing written to {out}: {err}") from None
         for f in fits:
             table: CalibrationTable = f["table"]
             say(f"channel {f['channel']}: i = {table.slope_mA_per_MPa:.3f} mA/MPa * dp + "

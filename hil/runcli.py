@@ -128,10 +128,10 @@ def add_subparsers(sub: Any) -> None:
                    help="channels to judge tracking on (default: those the rig sent a non-zero demand for)")
     p.set_defaults(func=cmd_check_log)
 
-    from hil import faultmatrix, soak
+    from hil import calibrate, faultmatrix, soak
 
     faultmatrix.add_subparser(sub)
-    from hil import calibrate; calibrate.add_subparser(sub)  # noqa: E702, I001
+    calibrate.add_subparser(sub)
     soak.add_subparser(sub)
 
 

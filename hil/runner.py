@@ -871,7 +871,11 @@ def _analyse_job(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], m
                            "events": len({r.get("event") for r in injections if r.get("action") != "skipped"})}
     if info.get("rss_kB"):
         entry["rss_kB"] = info["rss_kB"]
-    plot_report(log, run_dir / "report.png", _plant_channels(sc), f"{sc.name} / {name} ({mode})")
+    try:
+        plot_report(log, run_dir / "report.png", _plant_channels(sc), f"{sc.name} / {name} ({mode})")
+    except OSError as err:  # e.g. the disk filled up: the figures above stand, the picture is missing
+        (run_dir / "report.png").unlink(missing_ok=True)
+        entry["report_problem"] = f"{run_dir / 'report.png'}: not written ({err.strerror or err})"
     return name, entry, info
 
 

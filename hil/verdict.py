@@ -94,6 +94,8 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         safe = entry.get("nodes", {}).get("ecu", {}).get("safety", {}).get("safe_entries", 0)
         if safe:
             degraded.append(f"the ECU entered its safe state {safe} time(s)")
+    if entry.get("report_problem"):
+        degraded.append(entry["report_problem"])
     if entry.get("bad_frames"):
         degraded.append(f"{entry['bad_frames']} frame(s) in the log fail their CRC or cannot be decoded")
     if realtime:
