@@ -10,7 +10,8 @@ The runner waits until every node is connected, then hands all of them one start
 CLOCK_MONOTONIC (``perf_counter_ns``), so the ECU's reference and the plant's master-pressure profile share a
 time base. At the end (or on Ctrl-C / SIGTERM) it stops the nodes, lets the recorder drain and flush, stops
 the broker, joins every child with a timeout and kills what is left, so no process outlives a run. Children
-ignore SIGINT (the disposition is set before they are spawned): the runner alone decides the shutdown order.
+ignore SIGINT (blocked while they are spawned, ignored once they run): the runner alone decides the shutdown
+order.
 
 Lockstep run (``--lockstep``): the same :mod:`hil.nodes` classes in this process on :mod:`hil.simbus`,
 in simulated time (the frames carry simulated timestamps from 0), deterministic for a seed.
@@ -349,6 +350,7 @@ class RunOptions:
 
 def _child_setup() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked by the runner while spawning us
     return os.getppid()
 
 
@@ -498,12 +500,14 @@ def _recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
 
 @contextmanager
 def _sigint_ignored() -> Iterator[None]:
-    """Children spawned inside inherit SIG_IGN for SIGINT (kept across exec), so Ctrl-C reaches only us."""
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """Children spawned inside start with SIGINT blocked (the mask is kept across exec) until they ignore it,
+    so Ctrl-C reaches only us. SIGINT is blocked here too rather than ignored: one that arrives while a child
+    is being spawned stays pending and interrupts the runner right after, instead of being lost."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 @contextmanager

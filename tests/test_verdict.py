@@ -169,3 +169,20 @@ def test_sigterm_gives_an_interrupted_verdict(tmp_path: Path) -> None:
     assert marked_pids(marker) == []
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted" and summary["interrupted"] is True
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.15, 0.5, 1.0])
+def test_sigint_during_start_up_is_an_interrupt_not_a_traceback(tmp_path: Path, delay: float) -> None:
+    marker = uuid.uuid4().hex
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--duration", "4", "--out", str(tmp_path / "r"),
+                          "--no-progress"], cwd=ROOT, env=_env(marker), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(delay)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1] == "interrupted"
+    time.sleep(0.5)
+    assert marked_pids(marker) == []
