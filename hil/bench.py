@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from ecu import Measurement, make_controller
+from hil.errors import ConfigError
 from hil.experiments import ramp_to
 from plant import VALVE1, Plant, PlantConfig, ValveCommand
 
@@ -427,6 +428,10 @@ def _fmt(v: Any) -> str:
 
 def _main(args: argparse.Namespace) -> int:
     mode = "smoke" if args.smoke else "quick" if args.quick else "full"
+    if args.json is not None:
+        from hil.faultmatrix import out_file
+
+        out_file(args.json, "--json")  # a bad path is a one-line error now, not a traceback after the runs
 
     def say(what: str) -> None:
         print(f"# {what} ...", file=sys.stderr, flush=True)
@@ -443,6 +448,9 @@ def _main(args: argparse.Namespace) -> int:
               f"{bd['instrumented_wall_us_per_tick']:.1f} us per tick)")
         for label, us in bd["us_per_tick"].items():
             print(f"#   {label:<40} {us:7.2f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    if args.json is not None:
+        try:
+            Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+        except OSError as err:
+            raise ConfigError(f"--json {args.json}: cannot write the file ({err.strerror or err})") from err
     return 0

@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -31,6 +33,33 @@ from plant.vector import VectorChannels
 
 MPA = 1.0e6
 ECU_EVERY = 10
+TICK = 1.0e-3  #: the vectorised plant's tick [s] (VectorChannels' default)
+MIN_SAMPLES = 10
+"""Fewest tracking samples (one per ECU period after the first) an RMSE is computed from; fewer is refused."""
+MIN_DURATION = (MIN_SAMPLES * ECU_EVERY + 1) * TICK  #: the shortest --duration that gives MIN_SAMPLES [s]
+
+
+def samples(duration: float, tick: float = TICK) -> int:
+    """How many tracking samples :func:`run_controller` takes in ``duration`` seconds."""
+    return max(0, (int(round(duration / tick)) - 1) // ECU_EVERY)
+
+
+def effective_jobs(jobs: int | None, controllers: list[str]) -> tuple[int, str | None]:
+    """(processes to use, a note when ``jobs`` was capped): at most one per CPU and one per controller.
+
+    ``jobs`` below 1 is a :class:`ConfigError`; more than the CPUs is capped at ``os.cpu_count()`` with a
+    note (forking thousands of workers only thrashes the machine), more than the controllers silently.
+    """
+    cpus = os.cpu_count() or 1
+    note = None
+    if jobs is None:
+        jobs = cpus
+    elif isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1, got {jobs}")
+    elif jobs > cpus:
+        note = f"--jobs {jobs} is more than the {cpus} CPU(s) here; using {cpus}"
+        jobs = cpus
+    return max(1, min(jobs, len(controllers))), note
 
 
 @dataclass(frozen=True)
@@ -122,7 +151,10 @@ def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str
             raw = np.stack([np.full(n, pm_b), ch.pw]) + offsets + noise
             q = np.round(np.clip(raw, 0.0, sp.full_scale) / sp.lsb) * sp.lsb
             pm_meas, pw_meas = q[0].tolist(), q[1]
-    return np.sqrt(err2 / max(count, 1))
+    if count < MIN_SAMPLES:  # an RMSE of nothing would read as a perfect 0.0
+        raise ConfigError(f"--duration {duration} s gives {count} tracking sample(s) (one per 10 ms ECU period); "
+                          f"an RMSE needs at least {MIN_SAMPLES}: give --duration {MIN_DURATION:g} or more")
+    return np.sqrt(err2 / count)
 
 
 _shared_progress: Any = None
@@ -169,26 +201,37 @@ def _run_all(valves: list[ValveParams], temps: np.ndarray, controllers: list[str
 
 
 def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float = 6.0,
-                 out: Path | None = None, progress: bool = True, jobs: int | None = None) -> dict[str, Any]:
+                 out: Path | str | None = None, progress: bool = True, jobs: int | None = None) -> dict[str, Any]:
     """Draw ``n`` valves, run every controller on all of them, write campaign.json and campaign.png to ``out``.
 
-    ``jobs``: processes for the controllers (default: one per CPU, at most one per controller); the results
-    do not depend on it.
+    ``jobs``: processes for the controllers (default: one per CPU, at most one per controller, never more
+    than the CPUs); the results do not depend on it. Every argument and ``out`` (created and proven
+    writable) are checked before anything is computed: a problem is a one-line :class:`ConfigError`.
     """
     from tqdm import tqdm
 
-    if n < 1:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"--valves must be at least 1, got {n}")
-    if not duration > 0:
-        raise ConfigError(f"--duration must be positive, got {duration}")
-    if jobs is None:
-        jobs = min(len(controllers), os.cpu_count() or 1)
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be at least 1, got {jobs}")
+    if not controllers:
+        raise ConfigError("--controllers is empty; give at least one, e.g. --controllers smc-lpd")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise ConfigError(f"--seed {seed} must be a non-negative integer below 2**63")
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError(f"--duration {duration} must be a positive, finite number of seconds, e.g. --duration 6")
+    if samples(duration) < MIN_SAMPLES:
+        raise ConfigError(f"--duration {duration} s gives {samples(duration)} tracking sample(s) (one per 10 ms "
+                          f"ECU period); an RMSE needs at least {MIN_SAMPLES}: give --duration {MIN_DURATION:g} "
+                          "or more")
+    jobs, _ = effective_jobs(jobs, controllers)
+    dest: Path | None = None
+    if out is not None:
+        from hil.faultmatrix import out_dir
+
+        dest = out_dir(out)
     valves, temps = draw_valves(n, seed)
     results: dict[str, Any] = {"valves": n, "seed": seed, "duration_s": duration, "tolerances": {
         k: v for k, v in Tolerances().__dict__.items()}, "controllers": {}}
-    ticks = int(round(duration / 1e-3)) * len(controllers)
+    ticks = int(round(duration / TICK)) * len(controllers)
     t0 = time.perf_counter()
     with tqdm(total=ticks, desc=f"campaign {n} valves", unit="tick", disable=not progress) as bar:
         rmse = {c: r / MPA for c, r in _run_all(valves, temps, controllers, seed, duration, jobs, bar).items()}
@@ -200,10 +243,12 @@ def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float 
         }
     results["elapsed_s"] = time.perf_counter() - t0
     results["jobs"] = jobs
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "campaign.json").write_text(json.dumps(results, indent=1) + "\n")
-        _plot(rmse, out / "campaign.png", n)
+    if dest is not None:
+        try:
+            (dest / "campaign.json").write_text(json.dumps(results, indent=1) + "\n")
+            _plot(rmse, dest / "campaign.png", n)
+        except OSError as err:
+            raise ConfigError(f"--out {dest}: cannot write the results ({err.strerror or err})") from err
     return results
 
 
@@ -246,7 +291,10 @@ def _main(args: argparse.Namespace) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in controllers:
         make_controller(c)  # fails early with the list of known names
-    res = run_campaign(args.valves, controllers, args.seed, args.duration, Path(args.out),
+    _, note = effective_jobs(args.jobs, controllers)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
+    res = run_campaign(args.valves, controllers, args.seed, args.duration, args.out,
                        progress=not args.no_progress, jobs=args.jobs)
     print(f"{'controller':<12}{'mean':>10}{'median':>10}{'p95':>10}{'max':>10}   RMSE [MPa]")
     for c, r in res["controllers"].items():

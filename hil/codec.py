@@ -83,16 +83,38 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def load_database(path: str | os.PathLike[str] | None = None) -> Database:
+def load_database(path: str | os.PathLike[str] | None = None, max_bytes: int = 10 * 1024 * 1024) -> Database:
     """Load and validate a DBC file (the packaged one by default).
 
     Raises :class:`DbcError` with a one-line message naming the file and the problem when the file cannot be
-    read or parsed, or when :func:`validate_database` rejects it.
+    read or parsed, or when :func:`validate_database` rejects it. Only a regular file of at most
+    ``max_bytes`` (10 MiB; the packaged DBC has a few kB) is read: ``/dev/zero``, a FIFO, a directory or a
+    bigger file is refused without reading it.
     """
+    import io
+    import stat
+
     source = Path(path) if path is not None else default_dbc_path()
     try:
+        # non-blocking: opening a FIFO must not wait for a writer; the checks are on the open descriptor
+        fd = os.open(source, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise DbcError(f"{source}: not a regular file (a device, FIFO or directory); give a .dbc file {_FIX}")
+            limit = f"more than the {max_bytes / 2**20:g} MiB a DBC file may have; give the right file {_FIX}"
+            if st.st_size > max_bytes:
+                raise DbcError(f"{source}: {st.st_size} bytes, {limit}")
+            with os.fdopen(os.dup(fd), "rb") as fh:
+                raw = fh.read(max_bytes + 1)
+        finally:
+            os.close(fd)
+        if len(raw) > max_bytes:
+            raise DbcError(f"{source}: {limit}")
+        # as cantools.database.load_file reads a .dbc: cp1252, undecodable bytes replaced, universal newlines
+        text = io.TextIOWrapper(io.BytesIO(raw), encoding="cp1252", errors="replace").read()
         # strict=False: cantools' own structural errors are terse; validate_database reports them with a fix.
-        db = cantools.database.load_file(source, database_format="dbc", strict=False)
+        db = cantools.database.load_string(text, database_format="dbc", strict=False)
     except FileNotFoundError as err:
         raise DbcError(f"{source}: no such DBC file; check the path {_FIX}") from err
     except OSError as err:

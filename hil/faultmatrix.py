@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -447,8 +448,8 @@ def run_matrix(out: Path, *, controller: str = "smc-lpd", scenario_name: str = "
     from hil.scenarios import scenario
 
     sc = scenario(scenario_name)
+    out = out_dir(out)
     table = None if controller in TABLE_FREE_CONTROLLERS else make_table()
-    out.mkdir(parents=True, exist_ok=True)
     rows = []
     if realtime and spec is None:
         spec = resolve_bus()
@@ -494,6 +495,58 @@ def table(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def out_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
+    """The output directory a command writes into, created and proven writable now, before any computing.
+
+    Shared by ``hil faults``, ``soak``, ``paper`` and ``campaign``: an empty path (which would mean the current
+    directory), a file, a path that cannot be created or a directory that cannot be written to is a
+    :class:`~hil.errors.ConfigError` of one line. Built on :func:`hil.runcli._out_dir`, plus a real write of a
+    probe file, since ``os.access`` says yes to root even on a directory it cannot write to.
+    """
+    import tempfile
+
+    from hil.errors import ConfigError
+    from hil.runcli import _out_dir
+
+    text = os.fspath(path)
+    if not text.strip():
+        raise ConfigError(f"{option} '{text}' is empty (that would write into the current directory); "
+                          f"give a directory, e.g. {option} out/run")
+    if Path(text).exists() and not Path(text).is_dir():
+        raise ConfigError(f"{option} {text}: exists and is not a directory; choose another")
+    out = _out_dir(text)
+    try:
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".hil-write-probe-"):
+            pass
+    except OSError as err:
+        raise ConfigError(f"{option} {text}: cannot write in the directory ({err.strerror or err}); "
+                          "choose another") from err
+    return out
+
+
+def out_file(path: str | os.PathLike[str], option: str) -> Path:
+    """A file a command will write at its end (``hil bench --json``), checked now: one-line ConfigError."""
+    from hil.errors import ConfigError
+
+    text = os.fspath(path)
+    if not text.strip():
+        raise ConfigError(f"{option} '{text}' is empty; give a file name, e.g. {option} bench.json")
+    p = Path(text)
+    if p.is_dir():
+        raise ConfigError(f"{option} {text}: is a directory; give a file name, e.g. {option} {p / 'bench.json'}")
+    if not p.parent.is_dir():
+        raise ConfigError(f"{option} {text}: directory {p.parent} does not exist; create it first")
+    existed = p.exists()
+    try:
+        with open(p, "a", encoding="utf-8"):
+            pass
+    except OSError as err:
+        raise ConfigError(f"{option} {text}: cannot write the file ({err.strerror or err}); choose another") from err
+    if not existed:
+        p.unlink(missing_ok=True)
+    return p
+
+
 def add_subparser(sub: Any) -> None:
     """``hil faults``; registered by :func:`hil.runcli.add_subparsers`."""
     p = sub.add_parser("faults", help="run the fault matrix (lockstep by default) and write DIR/faults.json")
@@ -517,7 +570,8 @@ def cmd_faults(args: argparse.Namespace) -> int:
     assert duration is not None
     if duration < 1.8:
         raise ConfigError(f"--duration {duration} is too short: the matrix injects faults up to 1.6 s; use >= 1.8")
-    result = run_matrix(Path(args.out), controller=controller, scenario_name=args.scenario,
+    out = out_dir(args.out)
+    result = run_matrix(out, controller=controller, scenario_name=args.scenario,
                         duration=duration, realtime=args.realtime)
     print(f"fault matrix ({result['mode']}, {controller}, {args.scenario}, {duration:g} s per case)")
     print(table(result))

@@ -25,6 +25,7 @@ base, as the nodes' ``t_s``), ``timestamp`` (``t`` on the frames' timestamp base
 
 from __future__ import annotations
 
+import bisect
 import copy
 import dataclasses
 import difflib
@@ -33,8 +34,9 @@ import json
 import math
 import os
 import random
+import stat
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -52,6 +54,8 @@ __all__ = [
     "FaultError",
     "FaultSchedule",
     "InjectionLog",
+    "MAX_EVENTS",
+    "MAX_FILE_BYTES",
     "SensorFaults",
     "load_injections",
 ]
@@ -65,6 +69,11 @@ SENSOR_KINDS = ("sensor_stuck", "sensor_bias", "sensor_noise", "sensor_drift")
 PROCESS_KINDS = ("ecu_restart", "plant_restart")
 KINDS = FRAME_KINDS + INSERT_KINDS + BUS_KINDS + SENSOR_KINDS + PROCESS_KINDS
 ROLES = ("plant", "ecu")
+
+MAX_EVENTS = 100_000
+"""Most fault events one schedule may expand to (every repetition counts); a bigger one is refused when built."""
+MAX_FILE_BYTES = 10 * 1024 * 1024
+"""Largest faults file :meth:`FaultSchedule.load` reads (10 MiB); schedules are a few kB."""
 
 
 class FaultError(ConfigError):
@@ -112,7 +121,43 @@ def _message_sender(codec: Any, message: str) -> str:
     return "plant" if "PLANT" in senders else "ecu"
 
 
-def _check(f: Fault, where: str, codec: Any) -> Fault:
+def _read_regular(p: Path, what: str, limit: int, error: type[Exception]) -> bytes:
+    """The bytes of ``p`` if it is a regular file of at most ``limit`` bytes; otherwise ``error`` with the fix.
+
+    Opened non-blocking and checked on the open descriptor, so a FIFO does not hang the open and a path
+    swapped after a check is still caught; at most ``limit + 1`` bytes are ever read.
+    """
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    try:
+        fd = os.open(p, flags)
+    except OSError as err:
+        raise error(f"{p}: cannot read the {what} ({err.strerror or err}); check the path") from err
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{p}: not a regular file (a device, FIFO or directory); give a {what} on disk")
+        if st.st_size > limit:
+            raise error(f"{p}: {st.st_size} bytes, more than the {limit // (1024 * 1024)} MiB a {what} may have; "
+                        "give the right file")
+        chunks = []
+        left = limit + 1
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+    except OSError as err:
+        raise error(f"{p}: cannot read the {what} ({err.strerror or err}); check its permissions") from err
+    finally:
+        os.close(fd)
+    raw = b"".join(chunks)
+    if len(raw) > limit:
+        raise error(f"{p}: more than the {limit // (1024 * 1024)} MiB a {what} may have; give the right file")
+    return raw
+
+
+def _check(f: Fault, where: str, codec: Any, channels: int | None = None) -> Fault:
     def bad(text: str) -> FaultError:
         return FaultError(f"{where} ({f.kind}): {text}; see docs/reliability.md for the format")
 
@@ -165,6 +210,9 @@ def _check(f: Fault, where: str, codec: Any) -> Fault:
     if f.kind in SENSOR_KINDS:
         if not 0 <= f.channel <= 4:
             raise bad(f"'channel' {f.channel} outside 0 (master) .. 4")
+        if channels is not None and f.channel > channels:
+            raise bad(f"'channel' {f.channel} is not in the scenario, which has {channels} wheel channel(s); "
+                      f"give 0 (master) .. {channels}, or a scenario with more channels")
         if f.kind == "sensor_noise" and f.sigma <= 0:
             raise bad("needs 'sigma' > 0 MPa")
     if f.kind in PROCESS_KINDS and f.down <= 0:
@@ -183,6 +231,18 @@ class FaultSchedule:
     def __post_init__(self) -> None:
         for i, f in enumerate(self.faults):
             _check(f, f"{self.source}: fault {i + 1}", None)
+        n = self.n_events
+        if n > MAX_EVENTS:
+            i, big = max(enumerate(self.faults), key=lambda e: e[1].repeat)
+            raise FaultError(
+                f"{self.source}: the schedule expands to {n} fault events (every repetition counts; fault "
+                f"{i + 1} has repeat = {big.repeat}), more than the limit of {MAX_EVENTS}; lower 'repeat', or "
+                "cover a long stretch with one fault and 'duration'")
+
+    @property
+    def n_events(self) -> int:
+        """How many events :meth:`events` yields (the sum of ``repeat``), without expanding anything."""
+        return sum(f.repeat for f in self.faults)
 
     @classmethod
     def of(cls, *faults: Fault, seed: int = 0) -> FaultSchedule:
@@ -193,6 +253,9 @@ class FaultSchedule:
                    codec: Any = None) -> FaultSchedule:
         faults = []
         for i, entry in enumerate(entries):
+            if i >= MAX_EVENTS:
+                raise FaultError(f"{source}: more than {MAX_EVENTS} faults, the most one schedule may hold; "
+                                 "use 'repeat'/'every' or 'duration' instead of one entry per event")
             where = f"{source}: fault {i + 1}"
             if not isinstance(entry, Mapping):
                 raise FaultError(f"{where}: expected a table of keys (kind, at, ...), got {type(entry).__name__}")
@@ -215,12 +278,13 @@ class FaultSchedule:
 
     @classmethod
     def load(cls, path: str | os.PathLike[str], codec: Any = None) -> FaultSchedule:
-        """Read a TOML file (``[[fault]]`` tables) or, with pyyaml, a YAML file (a ``fault:`` list)."""
+        """Read a TOML file (``[[fault]]`` tables) or, with pyyaml, a YAML file (a ``fault:`` list).
+
+        Only a regular file of at most :data:`MAX_FILE_BYTES` is read (``/dev/zero``, a FIFO or a huge file
+        is refused without reading it), and the schedule may expand to at most :data:`MAX_EVENTS` events.
+        """
         p = Path(path)
-        try:
-            raw = p.read_bytes()
-        except OSError as err:
-            raise FaultError(f"{p}: cannot read the faults file ({err.strerror or err}); check the path") from err
+        raw = _read_regular(p, "faults file", MAX_FILE_BYTES, FaultError)
         if p.suffix.lower() in (".yaml", ".yml"):
             try:
                 import yaml  # type: ignore[import-untyped]
@@ -254,35 +318,53 @@ class FaultSchedule:
             raise FaultError(f"{p}: 'seed' must be an integer")
         return cls.from_dicts(entries, str(p), seed, codec)
 
-    def validate(self, codec: Any) -> None:
-        """Check message names against the DBC (``load`` does it when given the codec)."""
+    def validate(self, codec: Any, channels: int | None = None) -> None:
+        """Check message names against the DBC (``load`` does it when given the codec) and, with ``channels``
+        (the scenario's wheel channels), that every sensor fault is on a channel the scenario has."""
         for i, f in enumerate(self.faults):
-            _check(f, f"{self.source}: fault {i + 1}", codec)
+            _check(f, f"{self.source}: fault {i + 1}", codec, channels)
+
+    def events(self) -> Iterator[Fault]:
+        """Every repetition as a fault of its own, in time order, generated lazily (one repetition at a time).
+
+        The position in this sequence is the ``event`` in the injection log; equal times keep the order of
+        the faults in the schedule.
+        """
+
+        def reps(f: Fault) -> Iterator[Fault]:
+            for r in range(f.repeat):
+                yield dataclasses.replace(f, at=round(f.at + r * f.every, 9), repeat=1, every=0.0)
+
+        return heapq.merge(*(reps(f) for f in self.faults), key=lambda f: f.at)
 
     def expanded(self) -> list[Fault]:
-        """Every repetition as a fault of its own, sorted by time; the index is the ``event`` in the log."""
-        out = []
-        for f in self.faults:
-            for r in range(f.repeat):
-                out.append(dataclasses.replace(f, at=round(f.at + r * f.every, 9), repeat=1, every=0.0))
-        out.sort(key=lambda f: f.at)
-        return out
+        """:meth:`events` as a list (at most :data:`MAX_EVENTS` long); the index is the ``event`` in the log."""
+        return list(self.events())
 
     def for_bus(self, role: str, codec: Any) -> list[tuple[int, Fault]]:
         """(event, fault) of the faults a ``role`` node's :class:`FaultBus` applies."""
+        senders: dict[str, str] = {}
         out = []
-        for i, f in enumerate(self.expanded()):
-            if f.kind in FRAME_KINDS and _message_sender(codec, f.message) == role:
-                out.append((i, f))
+        for i, f in enumerate(self.events()):
+            if f.kind in FRAME_KINDS:
+                sender = senders.get(f.message)
+                if sender is None:
+                    sender = senders[f.message] = _message_sender(codec, f.message)
+                if sender == role:
+                    out.append((i, f))
             elif f.kind in INSERT_KINDS + BUS_KINDS and f.node == role:
                 out.append((i, f))
         return out
 
     def sensor(self) -> list[tuple[int, Fault]]:
-        return [(i, f) for i, f in enumerate(self.expanded()) if f.kind in SENSOR_KINDS]
+        if not any(f.kind in SENSOR_KINDS for f in self.faults):
+            return []
+        return [(i, f) for i, f in enumerate(self.events()) if f.kind in SENSOR_KINDS]
 
     def restarts(self) -> list[tuple[int, Fault]]:
-        return [(i, f) for i, f in enumerate(self.expanded()) if f.kind in PROCESS_KINDS]
+        if not any(f.kind in PROCESS_KINDS for f in self.faults):
+            return []
+        return [(i, f) for i, f in enumerate(self.events()) if f.kind in PROCESS_KINDS]
 
     def to_json(self) -> list[dict[str, Any]]:
         return [{k: v for k, v in dataclasses.asdict(f).items() if v != getattr(_DEFAULT, k) or k in ("kind", "at")}
@@ -346,6 +428,7 @@ class _Active:
     finished: bool = False
     stale: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    rank: int = 0  # position in the list the bus or hook was given: the order faults are tried in
 
     def window(self, t: float) -> bool:
         """Is this fault active at ``t`` (and, for counted faults, frames still to affect)?"""
@@ -355,6 +438,49 @@ class _Active:
         if f.duration > 0:
             return t < f.at + f.duration - 1e-9
         return self.done < f.count
+
+    def over(self, t: float) -> bool:
+        """Will this fault never be active again (node time only moves forward)?"""
+        f = self.fault
+        if f.duration > 0:
+            return t >= f.at + f.duration - 1e-9
+        return self.done >= f.count
+
+
+class _Due:
+    """Faults handed out when their time comes, so that a node's per-frame (per-sample) work depends on the
+    faults active at the moment, not on how many are scheduled: a queue in time order and a cursor."""
+
+    def __init__(self, faults: list[tuple[int, Fault]]) -> None:
+        queue = [_Active(i, f, rank=r) for r, (i, f) in enumerate(faults)]
+        queue.sort(key=lambda a: (a.fault.at, a.rank))
+        self._queue = queue
+        self._next = 0
+        self.next_at = queue[0].fault.at - 1e-9 if queue else math.inf  # (window's tolerance) nothing due before
+
+    def pop_due(self, t: float) -> list[_Active]:
+        """The faults not handed out yet whose start ``at`` is ``t`` or earlier, in time order."""
+        q = self._queue
+        start = self._next
+        end = start
+        while end < len(q) and t >= q[end].fault.at - 1e-9:
+            end += 1
+        self._next = end
+        self.next_at = q[end].fault.at - 1e-9 if end < len(q) else math.inf
+        return q[start:end]
+
+
+def _insert(active: list[_Active], a: _Active) -> None:
+    bisect.insort(active, a, key=lambda x: x.rank)
+
+
+def _drop_spent(active: list[_Active], t: float) -> None:
+    """Remove the faults at the head of ``active`` that will never be active again."""
+    k = 0
+    while k < len(active) and active[k].over(t):
+        k += 1
+    if k:
+        del active[:k]
 
 
 def _emulates_error_frames(bus: can.BusABC) -> bool:
@@ -372,7 +498,10 @@ class FaultBus(can.BusABC):
     """Wraps a node's bus and applies that node's share of a :class:`FaultSchedule` to what it sends.
 
     The driver calls :meth:`advance` with the node's time before each step (it releases delayed frames);
-    ``send`` uses the same time. ``recv`` and everything else pass straight through.
+    ``send`` uses the same time, which only moves forward. ``recv`` and everything else pass straight through.
+
+    Cost: a scheduled fault is looked at only from its ``at`` on and until it is over (its frames had, its
+    window past), so a send costs the same with ten scheduled faults as with :data:`MAX_EVENTS`.
     """
 
     def __init__(self, inner: can.BusABC, faults: list[tuple[int, Fault]], codec: Any, log: InjectionLog,
@@ -382,13 +511,13 @@ class FaultBus(can.BusABC):
         self.log = log
         self.role = role
         self.now = 0.0
-        self._active = [_Active(i, f) for i, f in faults]
+        # scheduled faults wait in _due until their time; only the started, unfinished ones are looked at
+        # per frame (the frame faults by frame ID), so the cost of a send does not grow with the schedule
+        self._due = _Due(faults)
+        self._frame_ids = {f.message: codec.frame_id(f.message) for _, f in faults if f.kind in FRAME_KINDS}
         self._by_id: dict[int, list[_Active]] = {}
-        for a in self._active:
-            if a.fault.kind in FRAME_KINDS:
-                self._by_id.setdefault(codec.frame_id(a.fault.message), []).append(a)
-        self._inserts = [a for a in self._active if a.fault.kind in INSERT_KINDS]
-        self._bus_off = [a for a in self._active if a.fault.kind in BUS_KINDS]
+        self._inserts: list[_Active] = []
+        self._bus_off: list[_Active] = []
         self._held: list[tuple[float, int, can.Message]] = []
         self._seq = 0
         self._last_counter: dict[int, int] = {}
@@ -445,29 +574,38 @@ class FaultBus(can.BusABC):
         now = self.now
         if self._held:
             self.advance(now)
-        for a in self._bus_off:
-            if a.window(now):
-                if not a.started:
-                    a.started = True
-                    self._send_error_frame(a, "bus-off entered (emulated)")
-                self.stats["suppressed"] += 1
-                a.done += 1
-                self._record(a, "suppressed", msg)
-                raise can.CanOperationError("bus-off (emulated by hil.faults): frame not sent")
-            if a.started and not a.finished:
-                a.finished = True
-                self._record(a, "bus-off left (emulated)", frames=a.done)
-        for a in self._inserts:
-            if a.window(now):
-                a.done += 1
-                if a.fault.kind == "error_frame":
-                    self._send_error_frame(a, "inserted")
-                else:
-                    extra = can.Message(timestamp=self._stamp(), arbitration_id=a.fault.frame_id,
-                                        data=bytes([0xA5] * 8), is_extended_id=False, check=False)
-                    self.inner.send(extra)
-                    self.stats["inserted"] += 1
-                    self._record(a, "inserted", extra)
+        if now >= self._due.next_at:
+            self._start_due(now)
+        if self._bus_off:
+            off = self._bus_off
+            for a in off:
+                if a.window(now):
+                    _drop_spent(off, now)  # the ones before this one are over (their end recorded above)
+                    if not a.started:
+                        a.started = True
+                        self._send_error_frame(a, "bus-off entered (emulated)")
+                    self.stats["suppressed"] += 1
+                    a.done += 1
+                    self._record(a, "suppressed", msg)
+                    raise can.CanOperationError("bus-off (emulated by hil.faults): frame not sent")
+                if a.started and not a.finished:
+                    a.finished = True
+                    self._record(a, "bus-off left (emulated)", frames=a.done)
+            _drop_spent(off, now)
+        if self._inserts:
+            for a in self._inserts:
+                if a.window(now):
+                    a.done += 1
+                    if a.fault.kind == "error_frame":
+                        self._send_error_frame(a, "inserted")
+                    else:
+                        extra = can.Message(timestamp=self._stamp(), arbitration_id=a.fault.frame_id,
+                                            data=bytes([0xA5] * 8), is_extended_id=False, check=False)
+                        self.inner.send(extra)
+                        self.stats["inserted"] += 1
+                        self._record(a, "inserted", extra)
+            if any(a.over(now) for a in self._inserts):
+                self._inserts = [a for a in self._inserts if not a.over(now)]
         fid = msg.arbitration_id
         data = bytes(msg.data)
         own_counter = data[e2e.COUNTER_BYTE] >> 4 if len(data) == e2e.FRAME_LENGTH else None
@@ -483,6 +621,23 @@ class FaultBus(can.BusABC):
         finally:
             if own_counter is not None:
                 self._last_counter[fid] = own_counter
+            if actives:
+                # the faults skipped above are over (time moves forward) and so is the one applied, once it
+                # has had its frames: they lead the list and go, so each is looked at O(1) times in all
+                _drop_spent(actives, now)
+                if not actives:
+                    del self._by_id[fid]
+
+    def _start_due(self, now: float) -> None:
+        """Move the faults whose time has come to the lists :meth:`send` looks at (in schedule order)."""
+        for a in self._due.pop_due(now):
+            kind = a.fault.kind
+            if kind in FRAME_KINDS:
+                _insert(self._by_id.setdefault(self._frame_ids[a.fault.message], []), a)
+            elif kind in INSERT_KINDS:
+                _insert(self._inserts, a)
+            elif kind in BUS_KINDS:
+                _insert(self._bus_off, a)
 
     def _apply(self, a: _Active, msg: can.Message, data: bytes) -> None:
         kind = a.fault.kind
@@ -553,11 +708,19 @@ class SensorFaults:
     """
 
     def __init__(self, faults: list[tuple[int, Fault]], log: InjectionLog, seed: int = 0) -> None:
-        self._active = [_Active(i, f) for i, f in faults]
+        # as in FaultBus: faults wait in _due until their time, and only the started ones cost per sample
+        self._due = _Due(faults)
+        self._active: list[_Active] = []
         self.log = log
         self._rng = random.Random(seed)
 
     def __call__(self, t: float, readings: list[float]) -> list[float]:
+        if t >= self._due.next_at:
+            for a in self._due.pop_due(t):
+                _insert(self._active, a)
+        if not self._active:
+            return readings
+        spent = False
         for a in self._active:
             f = a.fault
             on = t >= f.at - 1e-9 and (f.duration <= 0 or t < f.at + f.duration - 1e-9)
@@ -566,6 +729,7 @@ class SensorFaults:
                     a.finished = True
                     self.log.add(t, "plant", f.kind, a.event, action="ended", channel=f.channel,
                                  samples=a.done)
+                spent = spent or (f.duration > 0 and t >= f.at + f.duration - 1e-9)
                 continue
             if f.channel >= len(readings):
                 continue
@@ -585,4 +749,7 @@ class SensorFaults:
                 v += f.rate * (t - f.at)
             readings[f.channel] = v
             a.done += 1
+        if spent:
+            self._active = [a for a in self._active
+                            if a.fault.duration <= 0 or t < a.fault.at + a.fault.duration - 1e-9]
         return readings

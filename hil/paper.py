@@ -353,14 +353,17 @@ def table2_text(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run_experiments(names: list[str], out: Path, progress: bool = True) -> dict[str, dict[str, Any]]:
+def run_experiments(names: list[str], out: Path | str, progress: bool = True) -> dict[str, dict[str, Any]]:
+    """Run the named experiments into ``out`` (checked first: a bad --out is a one-line ConfigError)."""
     from tqdm import tqdm
 
     known = {**EXPERIMENTS, **EXTRA_EXPERIMENTS}
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ConfigError(f"unknown experiment(s) {', '.join(unknown)}; known: {', '.join(known)}")
-    out.mkdir(parents=True, exist_ok=True)
+    from hil.faultmatrix import out_dir
+
+    out = out_dir(out)
     plt = _plt()
     ctx = Context()
     results: dict[str, dict[str, Any]] = {}
@@ -386,7 +389,7 @@ def add_subparser(subparsers: Any) -> None:
 def _main(args: argparse.Namespace) -> int:
     names = args.experiments or list(EXPERIMENTS)
     t0 = time.perf_counter()
-    results = run_experiments(names, Path(args.out), progress=not args.no_progress)
+    results = run_experiments(names, args.out, progress=not args.no_progress)
     for name, data in results.items():
         print(summary_line(data))
         if name == "table2":

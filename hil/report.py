@@ -1,7 +1,7 @@
 """What a run's candump log says: frame counts and rates, tracking RMSE per channel, and the report plot.
 
 Everything here is computed from ``candump.log`` alone, read once with :func:`hil.candump.load_log`
-(python-can's reader, decoded through the project's codec), never from the nodes' memory, so the figures
+(the strict candump reader, decoded through the project's codec), never from the nodes' memory, so the figures
 describe what went over the bus. RMSE pairing rule (:func:`hil.candump.tracking_rmse`): each WheelPressureN
 sample is compared with the newest PressureDemandN (the rig's demand, BrakePressureDemand) at or before its
 timestamp, over the scenario window: from the first demand frame with RigState run to the last demand frame
@@ -91,6 +91,7 @@ def analyse(log: candump.Log | str | os.PathLike[str], channels: int, codec: Cod
         "unknown_ids": [hex(i) for i in log.unknown_ids],
         "error_frames": len(log.error_frames),
         "log_span_s": round(log.duration, 6),
+        "log_problems": [p.message for p in log.problems],
     }
 
 

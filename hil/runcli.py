@@ -172,13 +172,21 @@ def _scenario(args: argparse.Namespace) -> Any:
 
 def _out_dir(path: str) -> Path:
     """Create the output directory now; an unwritable one is a one-line error, not a traceback later."""
+    if not str(path).strip():
+        raise ConfigError("--out '': give a directory, e.g. --out out/run (an empty path would write into the "
+                          "current directory)")
     out = Path(path)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ConfigError(f"--out {path}: cannot create the directory ({err.strerror or err}); choose another") from err
-    if not os.access(out, os.W_OK):
-        raise ConfigError(f"--out {path}: the directory is not writable; choose another")
+    probe = out / ".hil-write-test"
+    try:  # os.access says yes to root even on a read-only file system: try it
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ConfigError(f"--out {path}: the directory is not writable ({err.strerror or err}); choose another") \
+            from err
     return out
 
 
@@ -304,7 +312,7 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     if faults is not None:
         for name, entry in summary["controllers"].items():
             inj = entry.get("injections", {})
-            print(f"{name}: {inj.get('events', 0)} of {len(faults.expanded())} scheduled fault event(s) injected "
+            print(f"{name}: {inj.get('events', 0)} of {faults.n_events} scheduled fault event(s) injected "
                   f"({inj.get('records', 0)} records in faults.jsonl)")
     from hil.verdict import EXIT_CODES
 
@@ -371,10 +379,14 @@ def _table(args: argparse.Namespace, channels: int) -> tuple[Any, str | None]:
     return tables[:channels] if len(tables) >= channels else tables, f"{path} ({meta})"
 
 
-def _node_faults(args: argparse.Namespace, dbc: str | None, role: str) -> Any:
+def _node_faults(args: argparse.Namespace, dbc: str | None, role: str, channels: int | None = None) -> Any:
     schedule = _faults(args, dbc)
     if schedule is None:
         return None
+    if channels is not None:
+        from hil.codec import Codec, load_database
+
+        schedule.validate(Codec(load_database(dbc)), channels=channels)
     if schedule.restarts():
         raise ConfigError(f"--faults {args.faults}: process restarts (ecu_restart, plant_restart) are carried out "
                           "by `hil run --faults`, not by one node; remove them here")
@@ -413,7 +425,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         params = _params(args, controllers)
         table, table_source = _table(args, args.channels)
     dbc = _dbc(args)
-    faults = _node_faults(args, dbc, role)
+    faults = _node_faults(args, dbc, role, sc.channels if role == "plant" else None)
     spec = _spec(args, may_start_broker=False)
     codec = Codec(load_database(dbc))
     from hil.faults import FaultBus, InjectionLog, SensorFaults
@@ -587,15 +599,21 @@ def cmd_vcan(args: argparse.Namespace) -> int:
 
 
 def cmd_check_log(args: argparse.Namespace) -> int:
-    """Summarise a candump log: frames per message, CRC failures, lost frames, unknown IDs, error frames."""
+    """Summarise a candump log: frames per message, CRC failures, lost frames, unknown IDs, error frames.
+
+    Exit 0 only for a clean log; 1 when it has problems (malformed or cut-short lines, time out of order,
+    several channels, FD frames, undecodable frames, CRC failures: listed under ``problems``, verdict
+    ``problems``); 2 (a HilError) when it cannot be read at all.
+    """
     from hil.candump import load_log
     from hil.faultmatrix import frame_accounting
 
     dbc = _dbc(args)
-    log = load_log(args.log, dbc)
+    log = load_log(args.log, dbc, strict=False)  # every malformed line a problem, not the end of the read
     acc = frame_accounting(log, clock=False)  # any log: a sender's overrun is a gap, not a loss
     out = {
         "log": str(args.log),
+        "channel": log.channel,
         "frames": len(log.frames),
         "duration_s": round(log.duration, 6),
         "by_message": acc["by_message"],
@@ -619,6 +637,14 @@ def cmd_check_log(args: argparse.Namespace) -> int:
                     channels = ch
     if not 1 <= channels <= MAX_CHANNELS:
         raise ConfigError(f"--channels {channels}: give 1..{MAX_CHANNELS}")
-    out["tracking"] = demand_tracking(log, channels)  # None: the log has no running scenario's demand
+    # None: the log has no running scenario's demand, or (a problem below) its time runs backwards
+    out["tracking"] = None if log.out_of_order else demand_tracking(log, channels)
+    problems = log.problems
+    out["problems"] = [p.as_dict() for p in problems]
+    out["verdict"] = "problems" if problems else "ok"
     print(json.dumps(out, indent=2))
-    return 0
+    for p in problems[:20]:
+        print(f"problem: {p.message}", file=sys.stderr)
+    if len(problems) > 20:
+        print(f"problem: ... {len(problems) - 20} more in the JSON", file=sys.stderr)
+    return 1 if problems else 0

@@ -224,7 +224,7 @@ def run_lockstep(
     out_dir.mkdir(parents=True, exist_ok=True)
     codec = Codec(load_database(dbc))
     schedule: FaultSchedule = faults if faults is not None else FaultSchedule()
-    schedule.validate(codec)
+    schedule.validate(codec, channels=sc.channels)
     hub = SimHub()
     duration = sc.duration if duration is None else duration
     ticks = int(round(duration / PLANT_PERIOD))
@@ -972,7 +972,7 @@ def run(
     dbc_path = None if dbc is None else str(dbc)
     codec = Codec(load_database(dbc_path))  # a bad DBC fails here, before any process starts
     if faults is not None:
-        faults.validate(codec)
+        faults.validate(codec, channels=sc.channels)
     if spec is None and not lockstep:
         spec = resolve_bus()
     opts = RunOptions(faults=faults, dbc=dbc_path, params=params or None)
@@ -1007,6 +1007,7 @@ def run(
             for name in controllers]
     statuses: list[str] = []
     sim_wall = 0.0
+    current: list[Path | None] = [None]  # the run folder of the controller running now
 
     def record(name: str, entry: dict[str, Any] | None, info: dict[str, Any], extra: list[str]) -> None:
         status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
@@ -1053,6 +1054,7 @@ def run(
         else:
             assert spec is not None
             for sc_, name, run_dir, table_, dur, mode, opts_ in jobs:
+                current[0] = run_dir
                 info = run_realtime(sc_, name, run_dir, spec, table_, dur, progress, options=opts_)
                 entry, extra = _safe_analyse(sc_, name, run_dir, info, mode, dbc_path)
                 record(name, entry, info, extra)
@@ -1066,6 +1068,11 @@ def run(
         summary["problems"].append(f"interrupted after {len(statuses)} of {len(jobs)} controller run(s); "
                                    "the finished ones are kept above")
         summary["interrupted"] = True
+        if current[0] is not None and (current[0] / "candump.log").exists():
+            # no analysis (be quick): what the interrupted controller's log kept
+            with open(current[0] / "candump.log", "rb") as fh:
+                summary["frames_in_log"] = sum(1 for _ in fh)
+            summary["log"] = str(current[0] / "candump.log")
         write_summary(out, summary)
         raise
     summary["status"] = verdict.worst(statuses)

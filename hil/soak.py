@@ -179,14 +179,15 @@ def totals(result: dict[str, Any]) -> dict[str, int]:
 def run_soak(duration: float, out: Path, controller: str = "smc-lpd", scenario_name: str = "tracking",
              spec: Any = None, progress: bool = True) -> dict[str, Any]:
     """A real multi-process run of ``duration`` seconds with sequence frames and RSS sampling."""
+    from hil.faultmatrix import out_dir
     from hil.nodes import TABLE_FREE_CONTROLLERS, make_table
     from hil.runner import RunOptions, resolve_bus, run_realtime
     from hil.scenarios import scenario
 
     sc = scenario(scenario_name).with_(duration=duration)
+    out = out_dir(out)
     spec = spec if spec is not None else resolve_bus()
     table = None if controller in TABLE_FREE_CONTROLLERS else make_table()
-    out.mkdir(parents=True, exist_ok=True)
     info = run_realtime(sc, controller, out, spec, table, duration, progress,
                         options=RunOptions(soak=True, max_timing_samples=60_000))
     seq = info.get("recorder", {}).get("sequence", {})
@@ -234,9 +235,12 @@ def cmd_soak(args: argparse.Namespace) -> int:
 
     duration = _duration(args.duration, 600.0)
     assert duration is not None
+    from hil.faultmatrix import out_dir
+
     controller = _controller(args.controller, allow_all=False)[0]
     scenario(args.scenario)
-    report = run_soak(duration, Path(args.out), controller, args.scenario,
+    out = out_dir(args.out)
+    report = run_soak(duration, out, controller, args.scenario,
                       progress=not args.no_progress and sys.stderr.isatty())
     t = report["totals"] or {}
     print(f"soak {duration:.0f} s: lost {t.get('lost')}, duplicated {t.get('duplicated')}, "

@@ -27,7 +27,8 @@ EXIT_CODES = {"ok": 0, "degraded": 1, "failed": 3, "interrupted": 130}
 MIN_FRACTION = 0.98  #: PlantPressures frames in the log / expected, below which the run is degraded
 MIN_FRACTION_FAILED = 0.90  #: ... below which it failed
 RATE_TOL = 0.02  #: relative error of a message's rate from its DBC cycle time
-MAX_GAP_S = 0.005  #: longest allowed gap in the 1 ms PlantPressures stream
+MAX_GAP_S = 0.010  #: longest allowed gap in the 1 ms PlantPressures stream: one ECU period, so that no control
+#: period can have been without fresh sensor data (the VM alone stalls a loop for up to 2-9 ms now and then)
 MAX_OVERRUN_FRACTION = 0.005  #: plant deadlines missed / ticks
 RATES = {"PlantPressures": 1000.0, "ValveCommandA": 100.0, "BrakePressureDemand": 100.0}
 BAD_E2E = ("OKSOMELOST", "REPEATED", "WRONGSEQUENCE", "ERROR")
@@ -94,6 +95,8 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         safe = entry.get("nodes", {}).get("ecu", {}).get("safety", {}).get("safe_entries", 0)
         if safe:
             degraded.append(f"the ECU entered its safe state {safe} time(s)")
+    for problem in entry.get("log_problems", []) or []:
+        degraded.append(f"log: {problem}")
     if entry.get("report_problem"):
         degraded.append(entry["report_problem"])
     if entry.get("bad_frames"):

@@ -113,12 +113,14 @@ def test_unreadable_logs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
         (tmp_path / "absent.log", "cannot open the log"),
         (tmp_path, "cannot open the log"),
         (garbage, "not ASCII"),
-        (malformed, "malformed.log:2: malformed candump -L line"),
         (odd, "odd number of hex digits"),
     ]
     for path, expected in cases:
         assert main(["check-log", str(path)]) == 2
         assert expected in _err(capsys)
+    # a log with readable frames and a bad line is read, and the bad line makes it fail the check (exit 1)
+    assert main(["check-log", str(malformed)]) == 1
+    assert "malformed.log:2: malformed candump -L line" in _err(capsys)
 
 
 def test_check_log_reads_a_good_log(capsys: pytest.CaptureFixture[str]) -> None:
@@ -169,3 +171,80 @@ def test_real_process_bad_dbc_and_bad_faults(tmp_path: Path) -> None:
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "missing 'at'" in res.stderr
     res = _subprocess("check-log", str(tmp_path / "absent.log"))
     assert res.returncode == 2 and res.stderr.startswith("error: ") and "Traceback" not in res.stderr
+
+
+# ------------------------------------- offline commands: every --out problem and bad campaign option
+# ("a run never lies", item 9). Each case failed before: a traceback (FileExistsError, FileNotFoundError,
+# IsADirectoryError after the whole computation, OverflowError, numpy's ValueError), or exit 0 with files
+# written into the current directory (--out '') or a campaign RMSE of 0.0 from no samples at all.
+
+_OFFLINE = {  # the cheapest run of each command that writes into --out (or --json)
+    "paper": ["paper", "fig7"],
+    "campaign": ["campaign", "--valves", "1", "--controllers", "pwm", "--duration", "0.2"],  # progress bar on
+    "faults": ["faults"],
+    "soak": ["soak", "--duration", "1"],
+}
+
+
+def _offline(*argv: str, cwd: Path = ROOT) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "hil.cli", *argv], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=120)
+
+
+def _only_error(res: subprocess.CompletedProcess[str], *expected: str) -> None:
+    """Exit status 2 and exactly one stderr line, `error: ...` (a progress bar would be a second line)."""
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert res.returncode == 2, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr and len(lines) == 1 and lines[0].startswith("error: "), res.stderr[-2000:]
+    assert res.stdout == "", res.stdout[-2000:]  # nothing computed, nothing reported
+    for text in expected:
+        assert text in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("command", sorted(_OFFLINE))
+def test_offline_out_on_a_file(tmp_path: Path, command: str) -> None:
+    target = tmp_path / "a-file"
+    target.write_text("keep me\n")
+    _only_error(_offline(*_OFFLINE[command], "--out", str(target)), "--out", "not a directory")
+    assert target.read_text() == "keep me\n"
+
+
+@pytest.mark.parametrize("command", sorted(_OFFLINE))
+def test_offline_out_that_cannot_be_created(command: str) -> None:
+    _only_error(_offline(*_OFFLINE[command], "--out", "/proc/hil-cannot-be-here/out"), "--out",
+                "cannot create the directory")
+
+
+@pytest.mark.parametrize("command", sorted(_OFFLINE))
+def test_offline_empty_out_is_refused(tmp_path: Path, command: str) -> None:
+    _only_error(_offline(*_OFFLINE[command], "--out", "", cwd=tmp_path), "--out '' is empty")
+    assert list(tmp_path.iterdir()) == []  # before: the results landed in the current directory
+
+
+@pytest.mark.parametrize(
+    ("json_path", "expected"),
+    [("{tmp}", "is a directory"), ("{tmp}/absent/bench.json", "does not exist"),
+     ("/proc/hil-cannot-be-here.json", "cannot write the file"), ("", "--json '' is empty")],
+)
+def test_bench_json_is_checked_before_measuring(tmp_path: Path, json_path: str, expected: str) -> None:
+    _only_error(_offline("bench", "--smoke", "--json", json_path.format(tmp=tmp_path), cwd=tmp_path), expected)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        (["--duration", "inf"], "must be a positive, finite number"),
+        (["--duration", "nan"], "must be a positive, finite number"),
+        (["--seed", "-1"], "--seed -1 must be a non-negative integer"),
+        (["--seed", str(2**63)], "below 2**63"),
+        (["--duration", "0.0001"], "gives 0 tracking sample(s)"),  # before: RMSE 0.0000 written as a result
+        (["--duration", "0.05"], "an RMSE needs at least 10"),
+        (["--controllers", ","], "--controllers is empty"),
+    ],
+)
+def test_bad_campaign_options(tmp_path: Path, extra: list[str], expected: str) -> None:
+    argv = ["campaign", "--valves", "1", "--controllers", "pwm", "--out", str(tmp_path / "c"), *extra]
+    _only_error(_offline(*argv), expected)
+    assert not (tmp_path / "c" / "campaign.json").exists()
