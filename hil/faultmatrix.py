@@ -90,6 +90,10 @@ def _cases() -> list[Case]:
              # phases 0, 1 and 5 ms after an ECU step: the best case, the worst case (29 ms) and between
              tuple(Fault(kind="drop", at=t, message=pp, duration=0.1) for t in (0.6, 1.001, 1.405)),
              "ecu", _LOSS_ECU, "ecu", reaction="zero_current", bound_ms=_ZERO_BOUND, horizon_s=0.05),
+        Case("demand loss: drop BrakePressureDemand 100 ms",
+             # the rig's demand stops: the ECU goes to its safe state as for lost sensors, then resumes
+             tuple(Fault(kind="drop", at=t, message="BrakePressureDemand", duration=0.1) for t in (0.6, 1.001, 1.405)),
+             "ecu", _LOSS_ECU, "ecu", reaction="zero_current", bound_ms=_ZERO_BOUND, horizon_s=0.05),
         Case("delay PlantPressures 3 ms (reorder)", _five("delay", pp, delay_ms=3.0), "ecu", _E2E, pp),
         Case("delay ValveCommandA 15 ms", _five("delay", vc, delay_ms=15.0), "plant", _E2E, vc),
         Case("duplicate PlantPressures", _five("duplicate", pp), "ecu", _E2E, pp),
