@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.errors import BusError, ConfigError
+from hil.errors import BusError, ConfigError, HilError
 
 __all__ = ["add_subparsers"]
 
@@ -454,17 +454,26 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         print(f"{what}; on {spec.describe()}; Ctrl-C to stop", file=sys.stderr, flush=True)
         fbus = bus if isinstance(bus, FaultBus) else None
 
+        from hil.localbus import dead_reason
+
+        gone: list[str] = []
+
         def work(k: int, t: float) -> None:
             if fbus is not None:
                 fbus.advance(t)
             node.step(t)
+            if k % 10 == 0:
+                reason = dead_reason(raw_bus)  # the local bus gave up reconnecting (None on other interfaces)
+                if reason is not None:
+                    gone.append(reason)
 
         ticks = None
         if role == "ecu" and duration is not None:
             ticks = int(round(duration / period))
         interrupted = False
         try:
-            loop.run(work, ticks=ticks, should_stop=(lambda: node.finished) if role == "plant" else None)
+            loop.run(work, ticks=ticks,
+                     should_stop=(lambda: bool(gone) or node.finished) if role == "plant" else (lambda: bool(gone)))
         except KeyboardInterrupt:
             interrupted = True
         stats = loop.stats()
@@ -482,13 +491,22 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             stats["params"] = params
         if inj.records:
             stats["injections"] = len(inj.records)
+        link = getattr(raw_bus, "link_stats", None)
+        if callable(link):
+            stats["bus_link"] = link()
     print(json.dumps(stats, indent=2))
+    if gone:
+        raise BusError(gone[0])
+    outages = int(stats.get("bus_link", {}).get("outages", 0) or 0)
+    if outages:
+        print(f"the bus was lost {outages} time(s) for {stats['bus_link'].get('outage_s', 0):.3f} s in all; "
+              "frames were not sent meanwhile (see bus_link)", file=sys.stderr)
     if role == "plant" and not node.finished:
         why = "it never started (no valid EcuStatusA seen)" if node.start_tick is None else \
             f"stopped at scenario time {node.scenario_time():.3f} s of {duration:g} s"
         print(f"scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
         return 1
-    return 0
+    return 1 if outages else 0
 
 
 def _term_as_interrupt(fn: Any) -> Any:
@@ -527,16 +545,32 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {out}: directory {out.parent} does not exist; create it first")
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
         end = None if duration is None else time.monotonic() + duration
-        writer = can.CanutilsLogWriter(str(out), channel="vcan0")
+        from hil.localbus import dead_reason
+
+        try:
+            writer = can.CanutilsLogWriter(str(out), channel="vcan0")
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
         rec = RecorderNode(bus, writer)
+        failure: HilError | None = None
         try:
             while end is None or time.monotonic() < end:
                 rec.drain(0.1)
         except KeyboardInterrupt:
             pass
+        except can.CanError as err:
+            failure = BusError(f"recording stopped after {rec.frames} frames: {dead_reason(bus) or err}")
+        except OSError as err:  # a full disk: what was written stays readable, whole lines but perhaps the last
+            failure = ConfigError(f"--out {out}: writing the log failed after {rec.frames} frames "
+                                  f"({err.strerror or err}); free space or choose another --out")
         finally:
-            writer.stop()
+            try:
+                writer.stop()
+            except OSError as err:
+                failure = failure or ConfigError(f"--out {out}: the log could not be completed ({err.strerror or err})")
     print(f"{rec.frames} frames -> {out}", file=sys.stderr)
+    if failure is not None:
+        raise failure
     return 0
 
 

@@ -482,8 +482,9 @@ def _recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
                     if time.monotonic() - flushed >= FLUSH_EVERY_S:
                         rec.flush()  # a recorder killed outright loses at most this interval
                         flushed = time.monotonic()
-                idle_since = time.monotonic()
-                while time.monotonic() - idle_since < 0.3:  # what is still in flight
+                idle_since = end_by = time.monotonic()
+                end_by += 2.0  # bounded: a client that floods the bus must not keep the recorder draining
+                while time.monotonic() - idle_since < 0.3 and time.monotonic() < end_by:  # still in flight
                     if rec.drain(0.05):
                         idle_since = time.monotonic()
             finally:

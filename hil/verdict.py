@@ -115,6 +115,10 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
             degraded.append(f"{clients} clients joined the local bus; the run has {expected_clients}: "
                             "someone else was on it")
         for flood in broker.get("floods", []) or []:
-            degraded.append(f"a client flooded the local bus: {flood}")
+            degraded.append(f"a client flooded the local bus: {flood.get('client')} at {flood.get('frames_per_s')} "
+                            f"frames/s" if isinstance(flood, dict) else f"a client flooded the local bus: {flood}")
+        if broker.get("clients_dropped_stalled"):
+            degraded.append(f"the local bus dropped {broker['clients_dropped_stalled']} client(s) that stopped "
+                            "reading")
     status = "failed" if failed else "degraded" if degraded else "ok"
     return status, failed + degraded, skipped

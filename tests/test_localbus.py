@@ -9,7 +9,7 @@ import can
 import pytest
 
 from hil.errors import ConfigError
-from hil.localbus import INTERFACE, RECORD, Broker, LocalBus, parse_channel
+from hil.localbus import INTERFACE, RECORD, Broker, LocalBus, dead_reason, parse_channel
 
 
 @pytest.fixture
@@ -97,6 +97,39 @@ def test_malformed_record_disconnects_only_that_client(broker: Broker) -> None:
         good.send(_msg())
         assert other.recv(2.0) is not None
         raw.close()
+
+
+def test_link_stats_and_limits_are_reported(broker: Broker) -> None:
+    with LocalBus(broker.channel) as a, LocalBus(broker.channel) as b:
+        _wait_clients(broker, 2)
+        a.send(_msg())
+        assert b.recv(2.0) is not None
+        assert b.link_stats() == {"outages": 0, "outage_s": 0.0, "reconnects": 0, "frames_unsent": 0,
+                                  "down": False, "last_error": None, "dead": None}
+        assert dead_reason(b) is None
+    stats = broker.stats
+    assert stats["floods"] == [] and stats["clients_dropped_stalled"] == 0 and stats["throttled"] == 0
+    assert stats["limits"]["max_clients"] == broker.max_clients == 16
+    assert sorted(c["frames_in"] for c in stats["clients"].values()) == [0, 1]
+
+
+def test_dead_reason_looks_through_wrappers_and_ignores_other_buses() -> None:
+    class Wrapper:
+        def __init__(self, inner: object) -> None:
+            self.inner = inner
+
+    class Gone:
+        dead = "the local bus at 127.0.0.1:1 is gone"
+
+    with can.Bus(interface="virtual", channel="x") as other:
+        assert dead_reason(other) is None and dead_reason(Wrapper(other)) is None
+    assert dead_reason(Wrapper(Gone())) == Gone.dead
+
+
+@pytest.mark.parametrize("bad", [-1, "soon", float("nan")])
+def test_reconnect_timeout_must_be_seconds(broker: Broker, bad: object) -> None:
+    with pytest.raises(can.CanInitializationError, match="reconnect_timeout"):
+        LocalBus(broker.channel, reconnect_timeout=bad)  # type: ignore[arg-type]
 
 
 def test_registered_with_python_can() -> None:
