@@ -120,7 +120,8 @@ def test_unreadable_logs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
         assert expected in _err(capsys)
     # a log with readable frames and a bad line is read, and the bad line makes it fail the check (exit 1)
     assert main(["check-log", str(malformed)]) == 1
-    assert "malformed.log:2: malformed candump -L line" in _err(capsys)
+    err = capsys.readouterr().err
+    assert "malformed.log:2: malformed candump -L line" in err and "Traceback" not in err
 
 
 def test_check_log_reads_a_good_log(capsys: pytest.CaptureFixture[str]) -> None:
