@@ -288,7 +288,10 @@ with open("/proc/self/statm") as statm:  # resident now (pages); the peak so far
     before = int(statm.read().split()[1]) * resource.getpagesize()
 log = load_log(sys.argv[1], codec)
 log.series("WheelPressure1"); log.series("PressureDemand1")
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+# VmHWM: this process's own peak. Not ru_maxrss: Linux carries that across execve from the parent (pytest,
+# hundreds of MB late in a full run), which made this measure depend on the tests run before it.
+with open("/proc/self/status") as status:
+    after = next(int(ln.split()[1]) for ln in status if ln.startswith("VmHWM:")) * 1024
 print(len(log.frames), after - before)
 """
 
