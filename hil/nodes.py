@@ -135,6 +135,7 @@ class _Node:
         self.events: deque[tuple[float, str, str, str]] = deque(maxlen=max_events)
         """(t [s], what, message or channel, detail) of everything unusual: E2E statuses other than OK,
         state-machine transitions, implausible values, unknown IDs, error frames, timeouts, resumptions."""
+        self.rx_timestamp = 0.0  #: bus timestamp of the frame being consumed [s since the epoch]
         self.soak = False
         self._soak_seq = 0
         self.tx_ok = 0  # frames handed to the bus without error (soak frames excluded)
@@ -256,6 +257,7 @@ class _Node:
             except CodecError:  # cannot happen for an 8-byte frame of a known ID; counted if it does
                 stats["rx_decode_errors"] += 1
                 continue
+            self.rx_timestamp = msg.timestamp  # when the bus received it (sender's time in lockstep)
             if self._consume(rx.name, values, t_s):
                 stats["rx_used"] += 1
             else:
@@ -394,6 +396,7 @@ class EcuNode(_Node):
         self._demand_fresh = False
         self._next_fresh = False
         self._demand_seen = False
+        self._demand_stamp: float | None = None
         self._demand_empty_periods = 0
         self._ch_bad_now = [False] * self.n  # a frame of this period had this channel implausible
         self._ch_off = [False] * self.n  # channel held off for implausible values
@@ -439,6 +442,7 @@ class EcuNode(_Node):
                     return False
                 new.append(d)
             self.demand[: self.n] = new
+            self._demand_stamp = self.rx_timestamp
             self.rig_state = int(v.get("RigState", 0))
             self._demand_fresh = True
             self._demand_seen = True
@@ -521,8 +525,9 @@ class EcuNode(_Node):
         look_ahead = self._next_fresh and self._demand_fresh
         rates: list[float | None] = [None] * self.n
         if look_ahead:
-            self.refs = [_clamp(0.5 * (self.demand[ch] + self.demand_next[ch]), 0.0, _P_MAX_MASTER * MPA)
-                         for ch in range(self.n)]
+            f = self._look_ahead_fraction(t_s)
+            self.refs = [_clamp(self.demand[ch] + f * (self.demand_next[ch] - self.demand[ch]), 0.0,
+                                _P_MAX_MASTER * MPA) for ch in range(self.n)]
             rates = [(self.demand_next[ch] - self.demand[ch]) / DEMAND_PERIOD for ch in range(self.n)]
         else:
             self.refs = [_clamp(self.demand[ch], 0.0, _P_MAX_MASTER * MPA) for ch in range(self.n)]
@@ -548,6 +553,24 @@ class EcuNode(_Node):
         self.faults_seen |= self.faults
         self.send_soak(t_s)
         self.steps += 1
+
+    def _look_ahead_fraction(self, t_s: float) -> float:
+        """How far from PressureDemand towards PressureDemandNext this period's reference lies (0..1).
+
+        The reference is the demand half a demand period before now: the frame's age (this step's time
+        minus the bus timestamp of the demand frame) less half a period, over the period. With the rig's and
+        the ECU's phases unrelated the age is anywhere in 0..10 ms, and a fixed fraction would make the
+        reference jump between two frames whenever the phase sits near a frame boundary. When the age is not
+        plausible (timestamps from another clock, e.g. an adapter's hardware clock) the midpoint is used.
+        """
+        stamp = self._demand_stamp
+        if stamp is None:
+            return 0.5
+        age = self.epoch + t_s - stamp
+        if not -0.001 <= age <= 3.0 * DEMAND_PERIOD:
+            self.stats["demand_age_implausible"] = self.stats.get("demand_age_implausible", 0) + 1
+            return 0.5
+        return _clamp((age - 0.5 * DEMAND_PERIOD) / DEMAND_PERIOD, 0.0, 1.0)
 
     def _update_channels(self, t_s: float) -> None:
         """Turn a channel off on an implausible reading; back on after ``resume_periods`` good periods."""

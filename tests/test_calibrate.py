@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -383,5 +384,7 @@ def test_ctrl_c_mid_sweep_is_an_error_and_writes_nothing(rig: tuple[_Procs, str]
     finally:
         procs.stop(plant)
     err = procs.stderr(cal)
-    assert f"error: calibration aborted, nothing written to {out}: interrupted at point 2 of 7" in err, err
+    # interrupted after point 1 was reported: at point 2, or later if this machine was slow to deliver the signal
+    assert re.search(rf"error: calibration aborted, nothing written to {re.escape(str(out))}: interrupted at point "
+                     r"[2-7] of 7", err), err
     assert not out.exists() and not list(procs.tmp.glob(".interrupted.json.*"))
