@@ -305,8 +305,9 @@ class EcuNode(_Node):
     """The ECU on the bus: one controller per channel. Call :meth:`step` once per ECU period (10 ms).
 
     It knows no scenario: each channel tracks the demand it receives. The reference of a period is the
-    midpoint of ``PressureDemandN`` and ``PressureDemandNextN`` (the demand one period ahead,
-    BrakePressureDemandNext), its rate the step between them; when the look-ahead frame is missing the
+    demand half a period before the step, interpolated between ``PressureDemandN`` and ``PressureDemandNextN``
+    (the demand one period ahead, BrakePressureDemandNext) by the frame's age (:meth:`_look_ahead_fraction`),
+    its rate the step between them; when the look-ahead frame is missing the
     reference is PressureDemandN and the law estimates the rate itself. The reference in use is echoed as
     ``PressureRefN``. Until usable PlantPressures *and* a usable demand have arrived the ECU is in state init
     and sends safe (off) commands.
