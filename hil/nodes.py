@@ -1,4 +1,4 @@
-"""The bus nodes: the plant emulator and the ECU, each doing one period of work per ``step()`` call.
+"""The bus nodes: the shared node plumbing (E2E receivers, sending, draining), the ECU and the recorder.
 
 A node owns nothing but its state, a python-can bus and the codec; it never reads a clock. Whoever drives it
 supplies the time: :class:`hil.rt.PeriodicLoop` in a real-time process (``hil plant``, ``hil ecu``, ``hil
@@ -7,7 +7,9 @@ classes, frame for frame, run in both.
 
 Frames (dbc/brake_hil.dbc): the plant sends PlantPressures every 1 ms, PlantStatusA(/B) every 10 ms (and at
 once when a channel's Deenergised/CommandTimeout flag changes) and AmbientTemperature every 100 ms; the ECU
-sends ValveCommandA(/B) and EcuStatusA(/B) every 10 ms. B frames exist only with three or more channels.
+sends ValveCommandA(/B) and EcuStatusA(/B) every 10 ms. B frames exist only with three or more channels. The
+rig (:class:`hil.rig.PlantNode`, reached from here as ``hil.nodes.PlantNode`` without this module importing the
+plant) also sends BrakePressureDemand and BrakePressureDemandNext every 10 ms.
 
 Reception (docs/reliability.md): every received frame of a message a node consumes goes through that
 message's :class:`hil.e2e_receiver.E2EReceiver`; a reception cycle that passes without a frame is fed as
