@@ -61,8 +61,9 @@ class Controller(ABC):
         self.period = period
         self.params: dict[str, float] = {**self.defaults, **{k: float(v) for k, v in params.items()}}
         for k, v in self.params.items():
-            if math.isnan(v):
-                raise ConfigError(f"controller {self.name!r}: parameter {k} must be a number, got {v}")
+            problem = _param_problem(k, v, self.defaults[k])
+            if problem is not None:
+                raise ConfigError(f"controller {self.name!r}: parameter {k}={v:g} {problem}")
         self.components: dict[str, float] = {}
         self.reset()
 
@@ -77,6 +78,31 @@ class Controller(ABC):
     @staticmethod
     def clamp_current(i: float) -> float:
         return min(max(i, 0.0), I_MAX)
+
+
+PARAM_MAX = 1.0e9  #: no gain, time or threshold of these laws is meaningful beyond this
+
+
+def _param_problem(name: str, v: float, default: float) -> str | None:
+    """Why a law's parameter value cannot be used, or None. Every gain, time constant and threshold of the
+    laws here is non-negative; ``lam`` (the sliding surface's lambda, eq 24, divided by in eq 27) is positive;
+    ``*_window`` parameters count ECU periods (whole numbers >= 1); only parameters whose default is infinite
+    (limits that are off) may be infinite."""
+    if math.isnan(v):
+        return "must be a number"
+    if math.isinf(v) and not (math.isinf(default) and v > 0):
+        return f"must be finite (at most {PARAM_MAX:g})"
+    if not math.isinf(v) and abs(v) > PARAM_MAX:
+        return f"is beyond {PARAM_MAX:g}"
+    if name.endswith("_window"):
+        if v < 1 or v != int(v):
+            return "counts ECU periods: give a whole number >= 1"
+    elif name in ("lam", "lambda"):
+        if v <= 0:
+            return "must be positive (eq 27 divides by it)"
+    elif v < 0:
+        return "must not be negative"
+    return None
 
 
 _REGISTRY: dict[str, Callable[..., Controller]] = {}

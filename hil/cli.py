@@ -37,9 +37,23 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _sigterm_is_an_interrupt() -> None:
+    """SIGTERM (docker stop, kill, timeout) ends any command as Ctrl-C does, from the first line on."""
+    import signal
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (main() called from a thread): leave the default
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
+    _sigterm_is_an_interrupt()
     try:
         parser = build_parser(command)  # imports most of the package: a Ctrl-C here is an interrupt too
         args = parser.parse_args(argv)

@@ -139,6 +139,7 @@ def add_subparsers(sub: Any) -> None:
 
 
 MAX_CHANNELS = 4  #: the DBC carries wheel pressures and commands for four channels
+MIN_RUN_S = 0.1  #: the shortest `hil run`: ten ECU periods
 
 
 def _scenario(args: argparse.Namespace) -> Any:
@@ -266,6 +267,9 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     controllers = _controller(args.controller, allow_all=True)
     sc = _scenario(args)
     duration = _duration(args.duration, sc.duration)
+    if duration < MIN_RUN_S:
+        raise ConfigError(f"--duration {duration:g}: a run needs at least {MIN_RUN_S:g} s (the ECU has to see "
+                          "valid pressures and demand before it controls), e.g. --duration 6")
     if args.lockstep and (args.interface or args.channel or args.bus != "auto" or args.bitrate is not None):
         raise ConfigError("--lockstep runs on its own virtual bus; drop --bus/-i/-c/-b or drop --lockstep")
     dbc = _dbc(args)
@@ -363,6 +367,9 @@ def _params(args: argparse.Namespace, controllers: list[str]) -> dict[str, float
                      for u in unknown]
             raise ConfigError(f"controller {name!r} has no gain {', '.join(hints)}; its gains: "
                               f"{', '.join(f'{k}={v:g}' for k, v in known.items()) or 'none'}")
+        from ecu import make_controller
+
+        make_controller(name, **out)  # the values, checked by the law itself, before any bus is opened
     return out
 
 
@@ -539,6 +546,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     from hil.runner import open_bus
 
     duration = _duration(args.duration, None)
+    if not str(args.out).strip():
+        raise ConfigError("--out '': give a log file, e.g. --out run.log")
     spec = _spec(args, may_start_broker=False)
     out = Path(args.out)
     if out.parent and not out.parent.exists():
@@ -561,16 +570,23 @@ def cmd_record(args: argparse.Namespace) -> int:
         except can.CanError as err:
             failure = BusError(f"recording stopped after {rec.frames} frames: {dead_reason(bus) or err}")
         except OSError as err:  # a full disk: what was written stays readable, whole lines but perhaps the last
-            failure = ConfigError(f"--out {out}: writing the log failed after {rec.frames} frames "
-                                  f"({err.strerror or err}); free space or choose another --out")
+            failure = ConfigError(f"--out {out}: writing the log failed after {rec.frames} frames received "
+                                  f"({err.strerror or err}); the file keeps what was written before (the last "
+                                  "line may be cut); free space or choose another --out")
         finally:
             try:
                 writer.stop()
             except OSError as err:
                 failure = failure or ConfigError(f"--out {out}: the log could not be completed ({err.strerror or err})")
-    print(f"{rec.frames} frames -> {out}", file=sys.stderr)
+    print(f"{rec.frames} frames received -> {out}", file=sys.stderr)
     if failure is not None:
         raise failure
+    link = getattr(bus, "link_stats", None)
+    stats = link() if callable(link) else {}
+    if stats.get("outages"):
+        print(f"the bus was lost {stats['outages']} time(s) for {stats.get('outage_s', 0):.3f} s in all: the log "
+              "has a hole there (frames sent meanwhile were not recorded)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -636,7 +652,8 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     """Summarise a candump log: frames per message, CRC failures, lost frames, unknown IDs, error frames.
 
     Exit 0 only for a clean log; 1 when it has problems (malformed or cut-short lines, time out of order,
-    several channels, FD frames, undecodable frames, CRC failures: listed under ``problems``, verdict
+    several channels, FD frames, undecodable frames, CRC failures, frames missing by the alive counters, gaps
+    longer than seven cycles: listed under ``problems``, verdict
     ``problems``); 2 (a HilError) when it cannot be read at all.
     """
     from hil.candump import load_log
@@ -645,6 +662,12 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     dbc = _dbc(args)
     log = load_log(args.log, dbc, strict=False)  # every malformed line a problem, not the end of the read
     acc = frame_accounting(log, clock=False)  # any log: a sender's overrun is a gap, not a loss
+    import numpy as np
+
+    from hil.codec import Codec, load_database
+
+    codec = Codec(load_database(dbc))
+    codec_cycle = {n: codec.cycle_time_s(n) for n in codec.message_names}
     out = {
         "log": str(args.log),
         "channel": log.channel,
@@ -673,7 +696,24 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         raise ConfigError(f"--channels {channels}: give 1..{MAX_CHANNELS}")
     # None: the log has no running scenario's demand, or (a problem below) its time runs backwards
     out["tracking"] = None if log.out_of_order else demand_tracking(log, channels)
-    problems = log.problems
+    problems = list(log.problems)
+    from hil.candump import Problem
+
+    for name, block in acc["by_message"].items():
+        # frames the alive counters prove missing, and gaps too long for a 4-bit counter to tell: either a
+        # sender that stopped or frames lost; the log alone cannot say which, so it is not a clean log
+        cycle = codec_cycle.get(name)
+        if block.get("lost"):
+            problems.append(Problem("lost", None, f"{name}: {block['lost']} frame(s) missing by the alive counter",
+                                    int(block["lost"])))
+        if block.get("long_gaps") and cycle:
+            ts = log.messages(name)
+            gaps = np.diff(ts) if ts.size > 1 else np.empty(0)
+            worst = int(np.argmax(gaps)) if gaps.size else 0
+            problems.append(Problem(
+                "gap", None, f"{name}: {block['long_gaps']} gap(s) longer than 7 cycles of {cycle * 1e3:g} ms, "
+                f"the longest {gaps[worst] * 1e3:.1f} ms at t={ts[worst]:.6f} s (frames lost, or the sender "
+                "stopped)", int(block["long_gaps"])))
     out["problems"] = [p.as_dict() for p in problems]
     out["verdict"] = "problems" if problems else "ok"
     print(json.dumps(out, indent=2))

@@ -889,6 +889,14 @@ def _lockstep_sim(job: tuple[Scenario, str, Path, Any, float, str, RunOptions]) 
     return run_lockstep(sc, name, run_dir, table, duration, faults=opts.faults, dbc=opts.dbc, params=opts.params)
 
 
+def _lockstep_job(job: tuple[Scenario, str, Path, Any, float, str, RunOptions], dbc: str | None
+                  ) -> tuple[dict[str, Any], dict[str, Any] | None, list[str]]:
+    """One lockstep controller run and its analysis, in a worker process."""
+    info = _lockstep_sim(job)
+    entry, extra = _safe_analyse(job[0], job[1], job[2], info, job[5], dbc)
+    return info, entry, extra
+
+
 def _noop(_: int) -> None:
     return None
 
@@ -1039,12 +1047,20 @@ def run(
                                                         mp_context=ctx) as pool:
                 list(pool.map(_noop, range(len(jobs))))  # start the workers before the clock
                 sim0 = time.perf_counter()
-                infos = list(pool.map(_lockstep_sim, jobs))
-                sim_wall = time.perf_counter() - sim0
-                analysed = list(pool.map(_safe_analyse, *zip(*[(j[0], j[1], j[2], i, j[5], dbc_path)
-                                                               for j, i in zip(jobs, infos)])))
-            for j, info, (entry, extra) in zip(jobs, infos, analysed):
-                record(j[1], entry, info, extra)
+                futures = {pool.submit(_lockstep_job, j, dbc_path): j for j in jobs}
+                done: dict[str, tuple[Any, Any, Any]] = {}
+                try:
+                    # each controller is recorded as it finishes, so an interrupt keeps the finished ones
+                    for fut in concurrent.futures.as_completed(futures):
+                        info, entry, extra = fut.result()
+                        done[futures[fut][1]] = (info, entry, extra)
+                        record(futures[fut][1], entry, info, extra)
+                finally:
+                    sim_wall = time.perf_counter() - sim0
+                    for fut in futures:
+                        fut.cancel()
+            # the summary lists controllers in the order asked for, whatever order they finished in
+            summary["controllers"] = {j[1]: summary["controllers"][j[1]] for j in jobs}
         elif lockstep:
             for j in jobs:
                 sim0 = time.perf_counter()
@@ -1077,6 +1093,7 @@ def run(
         write_summary(out, summary)
         raise
     summary["status"] = verdict.worst(statuses)
+    final = summary["status"]
     if lockstep and sim_wall > 0:
         wall = time.perf_counter() - wall0
         simulated = duration * len(controllers)
@@ -1086,5 +1103,9 @@ def run(
             "x_realtime": round(simulated / sim_wall, 1),  # plant, ECU, bus, codec and log writing
             "wall_s_with_analysis": round(wall, 3),  # + reading the logs back and drawing the reports
         }
-    write_summary(out, summary)
+    try:
+        write_summary(out, summary)
+    except ConfigError as err:  # e.g. the log filled the disk: say what the run itself came to as well
+        first = summary["problems"][0] if summary["problems"] else "no problem seen before"
+        raise ConfigError(f"{err}; the run itself: {final} ({first})") from err
     return summary

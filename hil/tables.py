@@ -48,12 +48,15 @@ def _num(where: str, key: str, v: Any) -> float:
 
 def load_table(path: str | os.PathLike[str]) -> tuple[list[CalibrationTable], str]:
     """Tables per channel (channel order) and a short description; ConfigError naming the problem."""
+    from hil.files import read_regular
+
     p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"--table {p}: no such file; make one with `hil calibrate --out {p}`")
+    raw = read_regular(p, "calibration table", 1024 * 1024, ConfigError)
     try:
-        doc = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"--table {p}: no such file; make one with `hil calibrate --out {p}`") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        doc = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ConfigError(f"--table {p}: not a readable JSON table ({err}); make one with `hil calibrate`") from err
     if not isinstance(doc, dict) or not isinstance(doc.get("channels"), list) or not doc["channels"]:
         raise ConfigError(f"--table {p}: needs a non-empty 'channels' list; make one with `hil calibrate`")

@@ -249,3 +249,15 @@ def test_bad_campaign_options(tmp_path: Path, extra: list[str], expected: str) -
     argv = ["campaign", "--valves", "1", "--controllers", "pwm", "--out", str(tmp_path / "c"), *extra]
     _only_error(_offline(*argv), expected)
     assert not (tmp_path / "c" / "campaign.json").exists()
+
+
+@pytest.mark.parametrize("param", ["lam=-5", "lam=0", "k=1e300", "rise_window=-1", "rise_window=2.5", "k=inf"])
+def test_a_gain_out_of_its_range_is_one_line(param: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--lockstep", "--duration", "0.5", "--param", param, "--out", "/nonexistent-not-used"]) == 2
+    assert "param" in _err(capsys)
+
+
+@pytest.mark.parametrize("option", ["--scenario", "--table"])
+def test_scenario_and_table_files_are_read_with_a_bound(option: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", "--lockstep", option, "/dev/zero", "--out", "/nonexistent-not-used"]) == 2
+    assert "not a regular file" in _err(capsys)

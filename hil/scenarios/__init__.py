@@ -38,6 +38,7 @@ __all__ = ["BUILTIN", "Scenario", "builtin_names", "load_scenario", "scenario", 
 MPA = 1.0e6
 T_MIN_C, T_MAX_C = -40.0, 125.0  #: the plant's temperature range (plant.params.PlantConfig)
 MAX_CHANNELS = 4  #: the DBC carries demands, pressures and commands for four channels
+MAX_FILE_BYTES = 1024 * 1024  #: a scenario file is read only if it is a regular file of at most this size
 
 _KEYS = {
     "description": "text",
@@ -165,14 +166,16 @@ def from_mapping(data: dict[str, Any], name: str, where: str) -> Scenario:
 
 def load_scenario(path: str | Path, name: str | None = None) -> Scenario:
     """Read a scenario file; ConfigError with the file, the key and the fix when it is malformed."""
+    from hil.files import read_regular
+
     p = Path(path)
+    if not p.exists():
+        raise ConfigError(f"{p}: no such scenario file; give a .toml path or one of {', '.join(builtin_names())}")
+    raw = read_regular(p, "scenario file", MAX_FILE_BYTES, ConfigError)
     try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such scenario file; give a .toml path or one of {', '.join(builtin_names())}") \
-            from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{p}: cannot read the scenario file ({err}); check the path and permissions") from err
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{p}: not a UTF-8 text file ({err.reason}); give a scenario TOML file") from err
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
