@@ -343,7 +343,14 @@ class Broker:
         self.stop()
 
     def serve_forever(self, should_stop: Callable[[], bool] | None = None, poll_s: float = 0.2) -> None:
-        """Relay until :meth:`stop` is called or ``should_stop()`` (polled every ``poll_s``) is true."""
+        """Relay until :meth:`stop` is called or ``should_stop()`` (polled every ``poll_s``) is true.
+
+        The relaying thread asks for SCHED_FIFO (as the nodes' loops do; not with ``HIL_NO_FIFO=1``): every
+        frame of a run passes through it, and at normal priority two spinning FIFO node loops on a two-core
+        machine could keep it off the CPU longer than the plant's 30 ms command timeout. It sleeps in
+        ``select`` between frames and a sender is capped at :data:`MAX_RATE_FPS`, so it cannot hog a core.
+        """
+        self.fifo = _thread_fifo(BROKER_PRIORITY)
         try:
             while not self._stopping.is_set():
                 if should_stop is not None and should_stop():
@@ -613,6 +620,20 @@ class Broker:
             elif sent or client.stalled_since is None:
                 client.stalled_since = time.monotonic()  # queued, and the last byte the kernel took was now
         self._set_events(client)
+
+
+BROKER_PRIORITY = 10  #: SCHED_FIFO priority of the relaying thread (the nodes' loops use 10 as well)
+
+
+def _thread_fifo(priority: int) -> bool:
+    """SCHED_FIFO for the calling thread where permitted; False (and nothing changed) otherwise."""
+    if os.environ.get("HIL_NO_FIFO", "").strip() not in ("", "0") or not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, PermissionError):
+        return False
+    return True
 
 
 def serve_in_process(channel_out: Any, stop: Any, port: int = 0) -> None:

@@ -699,7 +699,8 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     problems = list(log.problems)
     from hil.candump import Problem
 
-    for name, block in acc["by_message"].items():
+    for name, block in ([] if log.out_of_order else acc["by_message"].items()):
+        # (not judged on a log out of time order: that is its problem, and the counters' sequence means nothing)
         # frames the alive counters prove missing, and gaps too long for a 4-bit counter to tell: either a
         # sender that stopped or frames lost; the log alone cannot say which, so it is not a clean log
         cycle = codec_cycle.get(name)
