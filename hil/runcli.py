@@ -653,7 +653,7 @@ def cmd_check_log(args: argparse.Namespace) -> int:
 
     Exit 0 only for a clean log; 1 when it has problems (malformed or cut-short lines, time out of order,
     several channels, FD frames, undecodable frames, CRC failures, frames missing by the alive counters, gaps
-    longer than seven cycles: listed under ``problems``, verdict
+    longer than the counter can count (14 cycles): listed under ``problems``, verdict
     ``problems``); 2 (a HilError) when it cannot be read at all.
     """
     from hil.candump import load_log
@@ -664,6 +664,7 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     acc = frame_accounting(log, clock=False)  # any log: a sender's overrun is a gap, not a loss
     import numpy as np
 
+    from hil import e2e
     from hil.codec import Codec, load_database
 
     codec = Codec(load_database(dbc))
@@ -707,14 +708,18 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         if block.get("lost"):
             problems.append(Problem("lost", None, f"{name}: {block['lost']} frame(s) missing by the alive counter",
                                     int(block["lost"])))
-        if block.get("long_gaps") and cycle:
-            ts = log.messages(name)
-            gaps = np.diff(ts) if ts.size > 1 else np.empty(0)
-            worst = int(np.argmax(gaps)) if gaps.size else 0
-            problems.append(Problem(
-                "gap", None, f"{name}: {block['long_gaps']} gap(s) longer than 7 cycles of {cycle * 1e3:g} ms, "
-                f"the longest {gaps[worst] * 1e3:.1f} ms at t={ts[worst]:.6f} s (frames lost, or the sender "
-                "stopped)", int(block["long_gaps"])))
+        ts = log.messages(name)
+        if cycle and ts.size > 1:
+            # the 4-bit alive counter (0..14) counts up to 14 missing frames; past that it cannot tell a sender
+            # that paused from frames that were lost, so such a gap is a problem of the log
+            gaps = np.diff(ts)
+            blind = int(np.count_nonzero(gaps > (e2e.COUNTER_MAX + 0.5) * cycle))
+            if blind:
+                worst = int(np.argmax(gaps))
+                problems.append(Problem(
+                    "gap", None, f"{name}: {blind} gap(s) longer than {e2e.COUNTER_MAX} cycles of {cycle * 1e3:g} ms, "
+                    f"the longest {gaps[worst] * 1e3:.1f} ms at t={ts[worst]:.6f} s (frames lost, or the sender "
+                    "stopped: the alive counter cannot tell)", blind))
     out["problems"] = [p.as_dict() for p in problems]
     out["verdict"] = "problems" if problems else "ok"
     print(json.dumps(out, indent=2))
