@@ -61,6 +61,7 @@ from hil.nodes import (
     STATE_SAFE,
     _frame_channels,
     _Node,
+    ecu_side_reception,
 )
 
 __all__ = ["CalibrateNode", "CalibrationAborted", "DEFAULT_CURRENTS_MA", "SweepPoint", "add_subparser",
@@ -146,16 +147,8 @@ class CalibrateNode(_Node):
     ) -> None:
         n, cur = check_settings(channels, currents_mA, min_hold_s, max_hold_s, ramp_s, data_timeout_s,
                                 master_timeout_s)
-        consumed = {
-            "PlantPressures": (self.PERIOD, 0.0),
-            "AmbientTemperature": (0.100, 0.050),
-            "PlantStatusA": (0.010, 0.005),
-            # an ECU's own frames: consumed only to notice a second ECU on the bus
-            "ValveCommandA": (0.010, 0.005),
-            "EcuStatusA": (0.010, 0.005),
-        }
-        if n >= 3:
-            consumed["PlantStatusB"] = (0.010, 0.005)
+        # an ECU's own frames (ValveCommandA, EcuStatusA) are consumed only to notice a second ECU on the bus
+        consumed = ecu_side_reception(codec, self.PERIOD, n, ("ValveCommandA", "EcuStatusA"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
         self.n = n
         self.currents_mA = cur

@@ -95,6 +95,26 @@ def make_table() -> CalibrationTable:
     return nominal()
 
 
+def ecu_side_reception(codec: Codec, period: float, channels: int, extra: tuple[str, ...] = ()
+                       ) -> dict[str, tuple[float, float]]:
+    """Reception cycles (length, grace) [s] of what a node on the ECU side consumes: the rig's frames.
+
+    PlantPressures is judged per control ``period`` (ten 1 ms frames; a period without one is a cycle missed,
+    no grace); every other message by its DBC cycle time with half a cycle of grace. PlantStatusB only with
+    three or more channels.
+    """
+    names = ["AmbientTemperature", "PlantStatusA", *extra]
+    if channels >= 3:
+        names.append("PlantStatusB")
+    out: dict[str, tuple[float, float]] = {"PlantPressures": (period, 0.0)}
+    for name in names:
+        cycle = codec.cycle_time_s(name)
+        if cycle is None:
+            raise ConfigError(f"the DBC gives {name} no cycle time (GenMsgCycleTime); a consumer needs one")
+        out[name] = (cycle, 0.5 * cycle)
+    return out
+
+
 class _Rx:
     """One consumed message at a node: its E2E receiver and when its next reception cycle ends."""
 
@@ -342,15 +362,7 @@ class EcuNode(_Node):
             raise ConfigError(f"the ECU has 1..4 channels (the DBC carries four), not {channels}; e.g. --channels 3")
         if sensor_timeout_periods < 1 or resume_periods < 1:
             raise ConfigError("sensor_timeout_periods and resume_periods must be at least 1")
-        consumed = {
-            "PlantPressures": (self.PERIOD, 0.0),  # ten frames per period; a period without one is a cycle missed
-            "AmbientTemperature": (0.100, 0.050),
-            "PlantStatusA": (0.010, 0.005),
-            "BrakePressureDemand": (0.010, 0.005),
-            "BrakePressureDemandNext": (0.010, 0.005),
-        }
-        if n >= 3:
-            consumed["PlantStatusB"] = (0.010, 0.005)
+        consumed = ecu_side_reception(codec, self.PERIOD, n, ("BrakePressureDemand", "BrakePressureDemandNext"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
         self.n = n
         self.limits = limits
