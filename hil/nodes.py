@@ -448,30 +448,24 @@ class EcuNode(_Node):
             self.pm = pm
             self._fresh = True
             return any_ok
-        if name == "BrakePressureDemand":
-            new = []
+        if name in ("BrakePressureDemand", "BrakePressureDemandNext"):
+            prefix = "PressureDemand" if name == "BrakePressureDemand" else "PressureDemandNext"
+            values = []
             for ch in range(self.n):
-                d = v[f"PressureDemand{ch + 1}"] * MPA
+                d = v[f"{prefix}{ch + 1}"] * MPA
                 if not (math.isfinite(d) and 0.0 <= d <= self.limits.ref_max):
-                    self.event(t_s, "IMPLAUSIBLE", name, f"PressureDemand{ch + 1} {d / MPA!r} MPa")
+                    self.event(t_s, "IMPLAUSIBLE", name, f"{prefix}{ch + 1} {d / MPA!r} MPa")
                     return False
-                new.append(d)
-            self.demand[: self.n] = new
+                values.append(d)
+            if name == "BrakePressureDemandNext":
+                self.demand_next[: self.n] = values
+                self._next_fresh = True
+                return True
+            self.demand[: self.n] = values
             self._demand_stamp = self.rx_timestamp
             self.rig_state = int(v.get("RigState", 0))
             self._demand_fresh = True
             self._demand_seen = True
-            return True
-        if name == "BrakePressureDemandNext":
-            ahead = []
-            for ch in range(self.n):
-                d = v[f"PressureDemandNext{ch + 1}"] * MPA
-                if not (math.isfinite(d) and 0.0 <= d <= self.limits.ref_max):
-                    self.event(t_s, "IMPLAUSIBLE", name, f"PressureDemandNext{ch + 1} {d / MPA!r} MPa")
-                    return False
-                ahead.append(d)
-            self.demand_next[: self.n] = ahead
-            self._next_fresh = True
             return True
         if name == "AmbientTemperature":
             t_c = v["AmbientTemperature"]
