@@ -3,7 +3,7 @@
 Deadline ``k`` is ``start + k * period`` on ``perf_counter_ns()`` (CLOCK_MONOTONIC on Linux, shared by every
 process, so two processes given the same ``start_ns`` tick in phase). Each period the loop sleeps until about
 ``spin_margin`` before the deadline and spins on the clock for the rest: ``time.sleep`` alone wakes
-140-560 us late at p99 on the project's VMs, the bounded spin brings that to a few tens of us (BUS_NOTES).
+140-560 us late at p99 on the project's VMs, the bounded spin brings that to a few tens of us (docs/performance.md).
 
 When a tick's work ends after the next deadline, that deadline is missed: the loop counts it as an overrun and
 waits for the first deadline still ahead. It never runs ticks back to back to catch up, so the work function

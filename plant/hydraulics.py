@@ -12,7 +12,7 @@ Forces on the spool (eq 1): m x'' = -Fe + Fs + Fh - FB + Fc, with
   Fc = seat / end-stop contact force: while seated it is the supportive force F_N sin(a) of eq (15); it
        vanishes at the critical open equilibrium (16).
 Flow (eq 9) q = Cd Aj sqrt(2 dp / rho) with the two-regime regularisation of Ellman & Piche (1999), so
-that dp <= 0 gives reverse flow and no NaN (MODEL_NOTES item 5). Throttle area (7-3) Aj = kA x, capped
+that dp <= 0 gives reverse flow and no NaN (docs/model.md, MN 5). Throttle area (7-3) Aj = kA x, capped
 at the inlet section A0. Wheel cylinder (14): dpw/dt = (kw / Aw^2) q, plus the return check valve that a
 real modulator has in parallel with the inlet valve (flow back to the master cylinder when pw > pm).
 Coil: L di/dt = V - R(T) i.

@@ -5,7 +5,7 @@ pressure comes from a `Profile` evaluated at the plant's own tick count. The int
 (symplectic) Euler on the spool, exact exponential on the coil and explicit Euler on the wheel pressure,
 with `substeps` steps per tick; tests check it against scipy's solve_ivp on the same right-hand side.
 
-Coil driver (MODEL_NOTES item 6): a voltage-mode driver calibrated at the valve's reference temperature:
+Coil driver (docs/model.md, MN 6): a voltage-mode driver calibrated at the valve's reference temperature:
 it applies V = R(T_ref) * i_cmd, limited to [0, V_supply]. The coil's resistance follows the ambient
 temperature, so a cold coil draws more current than commanded and holds a larger pressure drop (Fig 12).
 PWM mode switches the coil between that on-current and 0 V at tick resolution.

@@ -16,7 +16,7 @@ MPA = 1e6
 
 
 def test_eq21_slope_and_offset_from_table1() -> None:
-    # MODEL_NOTES item 1: with the half angle 57 deg eq (21) gives 43.52 mA/MPa and 85.6 mA.
+    # docs/model.md, MN 1: with the half angle 57 deg eq (21) gives 43.52 mA/MPa and 85.6 mA.
     slope = VALVE1.A_static / VALVE1.Ki * 1e9
     assert slope == pytest.approx(43.52, abs=0.01)
     assert VALVE1.preload_force / VALVE1.Ki * 1e3 == pytest.approx(85.63, abs=0.01)
