@@ -9,8 +9,8 @@ the ECU and the recorder still need to be separate processes on one shared bus. 
 * :class:`LocalBus` is a :class:`can.BusABC`; ``can.Bus(interface="hil-local", channel="127.0.0.1:PORT")``
   opens one once this module is imported (it registers itself with python-can below).
 
-Why not an existing interface (measured on the development machines, docs/hil.md): python-can-remote listens on all addresses by default,
-takes the bus configuration from the client and serves files from disk; udp_multicast goes onto the LAN
+Why not an existing interface (docs/hil.md has the measurements): python-can-remote listens on all addresses by
+default, takes the bus configuration from the client and serves files from disk; udp_multicast goes onto the LAN
 unless confined and echoes a sender's frames back to it. This broker binds loopback only unless the caller
 passes ``allow_remote=True``, serves nothing but frames, and gives the client no say in anything on the
 server side: the wire carries fixed-size binary records (:data:`RECORD`) and nothing else, no pickle, no
