@@ -72,7 +72,6 @@ __all__ = ["CalibrateNode", "CalibrationAborted", "DEFAULT_CURRENTS_MA", "SweepP
 #: 0.1 .. pm - 0.1 MPa, seven points each.
 DEFAULT_CURRENTS_MA: tuple[float, ...] = (230.0, 210.0, 190.0, 170.0, 150.0, 130.0, 110.0)
 
-_I_MAX_MA = 1638.3  # the DBC's CoilCurrentCmdN range
 _MODE_OFF, _MODE_CURRENT = 0, 1
 
 
@@ -150,6 +149,7 @@ class CalibrateNode(_Node):
         # an ECU's own frames (ValveCommandA, EcuStatusA) are consumed only to notice a second ECU on the bus
         consumed = ecu_side_reception(codec, self.PERIOD, n, ("ValveCommandA", "EcuStatusA"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
+        self._i_max_ma = codec.signal_range("ValveCommandA", "CoilCurrentCmd1")[1]  # the DBC's range
         self.n = n
         self.currents_mA = cur
         self.min_hold_s = float(min_hold_s)
@@ -408,7 +408,7 @@ class CalibrateNode(_Node):
     # -- sending
 
     def _send_frames(self, t_s: float) -> None:
-        ma = min(max(self.command_mA, 0.0), _I_MAX_MA)
+        ma = min(max(self.command_mA, 0.0), self._i_max_ma)
         for name, channels in _frame_channels(self.n, "ValveCommandA", "ValveCommandB"):
             sig: dict[str, float] = {}
             for ch in channels:

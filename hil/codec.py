@@ -453,6 +453,15 @@ class Codec:
         cycle = self._cantools[self._compiled(name).name].cycle_time
         return cycle / 1000.0 if cycle else None
 
+    def signal_range(self, name: str, signal: str) -> tuple[float, float]:
+        """The DBC's [min|max] of ``signal`` in message ``name``, in its unit: what a sender may put on the bus
+        (a sender clamps to it rather than hand-copying the limits)."""
+        fields = self._compiled(name).fields
+        f = fields.get(signal)
+        if f is None:
+            raise CodecError(f"message '{name}' has no signal '{signal}'{_suggest(signal, fields)}")
+        return f.minimum, f.maximum
+
     def encode(self, name: str, signals: Mapping[str, float | str], counter: int) -> bytes:
         """Encode physical ``signals`` of message ``name``, E2E trailer filled with ``counter``.
 

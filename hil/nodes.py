@@ -56,10 +56,6 @@ MPA = 1.0e6
 MA = 1.0e-3
 TABLE_FREE_CONTROLLERS = frozenset({"smc", "pwm"})  #: controllers that take no calibration table
 
-_P_MAX_WHEEL = 10.23  # MPa, the DBC's WheelPressureN range
-_P_MAX_MASTER = 10.2375
-_I_MAX_MA = 1638.3
-_X_MAX_MM = 0.3069
 
 # ECU faults (EcuStatusA.EcuFaults)
 FAULT_SENSOR_TIMEOUT = 1
@@ -364,6 +360,9 @@ class EcuNode(_Node):
             raise ConfigError("sensor_timeout_periods and resume_periods must be at least 1")
         consumed = ecu_side_reception(codec, self.PERIOD, n, ("BrakePressureDemand", "BrakePressureDemandNext"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
+        # what the ECU's frames can carry, from the DBC
+        self._ref_max = codec.signal_range("EcuStatusA", "PressureRef1")[1] * MPA
+        self._i_max_ma = codec.signal_range("ValveCommandA", "CoilCurrentCmd1")[1]
         self.n = n
         self.limits = limits
         kw: dict[str, Any] = dict(params or {})
@@ -536,10 +535,10 @@ class EcuNode(_Node):
         if look_ahead:
             f = self._look_ahead_fraction(t_s)
             self.refs = [_clamp(self.demand[ch] + f * (self.demand_next[ch] - self.demand[ch]), 0.0,
-                                _P_MAX_MASTER * MPA) for ch in range(self.n)]
+                                self._ref_max) for ch in range(self.n)]
             rates = [(self.demand_next[ch] - self.demand[ch]) / DEMAND_PERIOD for ch in range(self.n)]
         else:
-            self.refs = [_clamp(self.demand[ch], 0.0, _P_MAX_MASTER * MPA) for ch in range(self.n)]
+            self.refs = [_clamp(self.demand[ch], 0.0, self._ref_max) for ch in range(self.n)]
         commands: list[Command] = []
         for ch in range(self.n):
             cmd = SAFE_COMMAND
@@ -605,10 +604,10 @@ class EcuNode(_Node):
                 c = self.commands[ch - 1]
                 ma = c.current * 1000.0
                 duty = c.duty * 100.0
-                if not (0.0 <= ma <= _I_MAX_MA and 0.0 <= duty <= 100.0):
+                if not (0.0 <= ma <= self._i_max_ma and 0.0 <= duty <= 100.0):
                     limited = True
                 mode = int(c.mode) if int(c.mode) in (0, 1, 2) else 0
-                sig[f"CoilCurrentCmd{ch}"] = _clamp(ma, 0.0, _I_MAX_MA) if math.isfinite(ma) else 0.0
+                sig[f"CoilCurrentCmd{ch}"] = _clamp(ma, 0.0, self._i_max_ma) if math.isfinite(ma) else 0.0
                 sig[f"ValveMode{ch}"] = mode
                 sig[f"PwmDuty{ch}"] = round(_clamp(duty, 0.0, 100.0)) if math.isfinite(duty) else 0
             self.send(name, sig, t_s)

@@ -33,10 +33,6 @@ from plant.profiles import Profile
 
 __all__ = ["PlantNode", "RIG_END", "RIG_RUN", "RIG_WAIT", "SensorHook", "START_MODES"]
 
-_P_MAX_WHEEL = 10.23  # MPa, the DBC's WheelPressureN range
-_P_MAX_MASTER = 10.2375
-_I_MAX_MA = 1638.3
-_X_MAX_MM = 0.3069
 DEMAND_PERIOD = 0.010  #: BrakePressureDemand(Next) cycle [s]; Next carries the demand this far ahead
 
 RIG_WAIT, RIG_RUN, RIG_END = 0, 1, 2  #: RigState values (BrakePressureDemand)
@@ -107,6 +103,13 @@ class PlantNode(_Node):
         self.finished = False
         self._demand_names = [f"PressureDemand{ch}" for ch in range(1, 5)]
         self._next_names = [f"PressureDemandNext{ch}" for ch in range(1, 5)]
+        # what the frames can carry, from the DBC: readings beyond it are clamped there, not refused
+        self._p_max_master = codec.signal_range("PlantPressures", "MasterPressure")[1]
+        self._p_max_wheel = codec.signal_range("PlantPressures", "WheelPressure1")[1]
+        self._p_max_demand = codec.signal_range("BrakePressureDemand", "PressureDemand1")[1]
+        self._i_max_ma = codec.signal_range("PlantStatusA", "CoilCurrent1")[1]
+        self._x_max_mm = codec.signal_range("PlantStatusA", "SpoolPosition1")[1]
+        self._t_range = codec.signal_range("AmbientTemperature", "AmbientTemperature")
         self.timeout_ticks = max(1, int(round(command_timeout_s / self.tick_s)))
         self.commands: list[ValveCommand] = [ValveCommand() for _ in range(self.n)]
         self._received: list[ValveCommand] = list(self.commands)
@@ -215,9 +218,9 @@ class PlantNode(_Node):
         if self.sensor_hook is not None:
             readings = self.sensor_hook(t_s, readings)
         if plausibility.finite(*readings):
-            sig: dict[str, float] = {"MasterPressure": _clamp(readings[0], 0.0, _P_MAX_MASTER)}
+            sig: dict[str, float] = {"MasterPressure": _clamp(readings[0], 0.0, self._p_max_master)}
             for name, p in zip(self._wheel_names, readings[1:]):
-                sig[name] = _clamp(p, 0.0, _P_MAX_WHEEL)
+                sig[name] = _clamp(p, 0.0, self._p_max_wheel)
             self.send("PlantPressures", sig, t_s)
         else:
             # A sensor that reads NaN/inf has no CAN value: the frame is not sent, the ECU sees it missing.
@@ -235,7 +238,7 @@ class PlantNode(_Node):
         if k // 100 != self._slot100:
             self._slot100 = k // 100
             self.send(
-                "AmbientTemperature", {"AmbientTemperature": _clamp(o.temperature_meas, -40.0, 164.7)}, t_s
+                "AmbientTemperature", {"AmbientTemperature": _clamp(o.temperature_meas, *self._t_range)}, t_s
             )
         self.ticks += 1
 
@@ -263,7 +266,7 @@ class PlantNode(_Node):
 
     def _demand_value(self, t_sc: float) -> float:
         d = self.scenario.demand.value(t_sc) / MPA
-        return _clamp(d, 0.0, _P_MAX_MASTER) if math.isfinite(d) else 0.0
+        return _clamp(d, 0.0, self._p_max_demand) if math.isfinite(d) else 0.0
 
     def _send_status(self, t_s: float) -> None:
         o = self.outputs
@@ -271,8 +274,8 @@ class PlantNode(_Node):
             sig: dict[str, float] = {}
             for ch in channels:
                 i = ch - 1
-                sig[f"CoilCurrent{ch}"] = _clamp(o.i[i] * 1000.0, 0.0, _I_MAX_MA)
-                sig[f"SpoolPosition{ch}"] = _clamp(o.x[i] * 1000.0, 0.0, _X_MAX_MM)
+                sig[f"CoilCurrent{ch}"] = _clamp(o.i[i] * 1000.0, 0.0, self._i_max_ma)
+                sig[f"SpoolPosition{ch}"] = _clamp(o.x[i] * 1000.0, 0.0, self._x_max_mm)
                 sig[f"Deenergised{ch}"] = int(self.timed_out[i] or self.commands[i].mode == ValveMode.OFF)
                 sig[f"CommandTimeout{ch}"] = int(self.timed_out[i])
             self.send(name, sig, t_s)
