@@ -67,6 +67,10 @@ from hil.nodes import (
 __all__ = ["CalibrateNode", "CalibrationAborted", "DEFAULT_CURRENTS_MA", "SweepPoint", "add_subparser",
            "check_settings", "cmd_calibrate", "fit_channels", "write_table"]
 
+# --currents are checked before any DBC is loaded, against the packaged DBC's CoilCurrentCmdN range; the
+# node itself clamps to the range of the DBC it runs with (Codec.signal_range)
+_I_MAX_MA = 1638.3
+
 #: The default sweep [mA], highest first. On the emulated valves at a 4 MPa master the drops are valve 1
 #: 3.32..0.56 MPa, valve 2 (1.688 mm sphere) 2.94..0.50 MPa, valve 3 (Ki 14.8 N/A) 3.83..0.80 MPa: all inside
 #: 0.1 .. pm - 0.1 MPa, seven points each.

@@ -295,3 +295,10 @@ def test_bus_load_two_channels_drops_the_second_pair(db: Database) -> None:
 def test_bus_load_channel_count(db: Database, channels: int) -> None:
     with pytest.raises(ConfigError, match="channels must be 1..4"):
         bus_load(db, channels=channels)
+
+
+def test_the_calibration_option_check_matches_the_dbc() -> None:
+    from hil.calibrate import _I_MAX_MA
+    from hil.codec import Codec
+
+    assert _I_MAX_MA == Codec(load_database()).signal_range("ValveCommandA", "CoilCurrentCmd1")[1]
