@@ -305,8 +305,12 @@ def test_compose_local_profile(tmp_path: Path) -> None:
         log_path = runs / "candump.log"
         assert log_path.is_file() and log_path.stat().st_size > 0, f"no candump log in {runs}:\n{_tail(up_text)}"
         res = _run([sys.executable, "-m", "hil.cli", "check-log", str(log_path)], timeout=300, cwd=ROOT)
-        assert res.returncode == 0, f"hil check-log failed: {_tail(res.stdout + res.stderr)}"
+        # clean (exit 0), or exit 1 for gaps alone: containers here get no SCHED_FIFO, and a stalled plant loop
+        # leaves a gap the alive counter cannot count; anything else (lost frames, CRC failures, cut lines) fails
+        assert res.returncode in (0, 1), f"hil check-log failed: {_tail(res.stdout + res.stderr)}"
         check = json.loads(res.stdout)
+        kinds = {p["kind"] for p in check.get("problems", [])}
+        assert kinds <= {"gap"}, f"hil check-log found problems: {check.get('problems')}"
         context = f"check-log: {json.dumps(check)}\n--- compose up:\n{_tail(up_text, 40)}"
 
         tracking = check.get("tracking")
