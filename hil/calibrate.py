@@ -213,9 +213,8 @@ class CalibrateNode(_Node):
                 p.pw_sum[ch] += pw
             return True
         if name == "AmbientTemperature":
-            t_c = v["AmbientTemperature"]
-            if not plausibility.temperature_ok(t_c, self.limits):
-                self.event(t_s, "IMPLAUSIBLE", name, f"{t_c} degC")
+            t_c = self._temperature(v, t_s)
+            if t_c is None:
                 return False
             self.temperatures.append(t_c)
             return True

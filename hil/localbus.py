@@ -496,13 +496,8 @@ class Broker:
         self._sel.register(sock, selectors.EVENT_READ, "refusing")
 
     def _drain_refused(self, sock: socket.socket) -> None:
-        try:
-            data = sock.recv(65536)  # whatever it sent is discarded, unread
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            data = b""
-        if not data:
+        data = _recv_now(sock, 65536)  # whatever it sent is discarded, unread
+        if data == b"":
             self._close_refused(sock)
 
     def _close_refused(self, sock: socket.socket) -> None:
@@ -558,12 +553,9 @@ class Broker:
                 self._set_events(client)
                 return
             want = min(want, room * size - len(client.inbuf))
-        try:
-            data = client.sock.recv(want)
-        except (BlockingIOError, InterruptedError):
+        data = _recv_now(client.sock, want)
+        if data is None:
             return
-        except OSError:
-            data = b""
         if not data:
             self._drop(client)
             return
@@ -620,6 +612,17 @@ class Broker:
             elif sent or client.stalled_since is None:
                 client.stalled_since = time.monotonic()  # queued, and the last byte the kernel took was now
         self._set_events(client)
+
+
+def _recv_now(sock: socket.socket, n: int) -> bytes | None:
+    """What a non-blocking socket has now (at most ``n`` bytes): None when nothing yet, ``b""`` when the peer
+    closed or the socket failed."""
+    try:
+        return sock.recv(n)
+    except (BlockingIOError, InterruptedError):
+        return None
+    except OSError:
+        return b""
 
 
 BROKER_PRIORITY = 10  #: SCHED_FIFO priority of the relaying thread (the nodes' loops use 10 as well)

@@ -153,6 +153,7 @@ class _Node:
         self.events: deque[tuple[float, str, str, str]] = deque(maxlen=max_events)
         """(t [s], what, message or channel, detail) of everything unusual: E2E statuses other than OK,
         state-machine transitions, implausible values, unknown IDs, error frames, timeouts, resumptions."""
+        self.limits: plausibility.Limits = plausibility.DEFAULT_LIMITS  #: subclasses set their own
         self.rx_timestamp = 0.0  #: bus timestamp of the frame being consumed [s since the epoch]
         self.soak = False
         self._soak_seq = 0
@@ -220,6 +221,14 @@ class _Node:
     def _consume(self, name: str, values: dict[str, float], t_s: float) -> bool:
         """Use the values of a frame the state machine passed; False if they are implausible."""
         raise NotImplementedError
+
+    def _temperature(self, values: dict[str, float], t_s: float) -> float | None:
+        """The AmbientTemperature of a frame [degC] if plausible, else None (and an IMPLAUSIBLE event)."""
+        t_c = values["AmbientTemperature"]
+        if not plausibility.temperature_ok(t_c, self.limits):
+            self.event(t_s, "IMPLAUSIBLE", "AmbientTemperature", f"{t_c} degC")
+            return None
+        return t_c
 
     def drain(self, t_s: float) -> None:
         """Read every frame waiting on the bus, classify each, and pass usable ones to :meth:`_consume`."""
@@ -467,9 +476,8 @@ class EcuNode(_Node):
             self._demand_seen = True
             return True
         if name == "AmbientTemperature":
-            t_c = v["AmbientTemperature"]
-            if not plausibility.temperature_ok(t_c, self.limits):
-                self.event(t_s, "IMPLAUSIBLE", name, f"{t_c} degC")
+            t_c = self._temperature(v, t_s)
+            if t_c is None:
                 return False
             self.temperature = t_c
             return True
