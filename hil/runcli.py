@@ -600,11 +600,12 @@ def cmd_bus(args: argparse.Namespace) -> int:
     if not 0 <= args.port < 65536:
         raise ConfigError(f"--port {args.port} must be 0 (let the OS choose) or 1..65535")
     broker = Broker(port=args.port)
-    print(broker.channel, flush=True)
-    print(
-        f"local bus on {broker.channel}; use --bus local -c {broker.channel}; Ctrl-C to stop", file=sys.stderr
-    )
-    try:
+    try:  # from the first line printed on, a stop (Ctrl-C, SIGTERM) is the normal end of a bus
+        print(broker.channel, flush=True)
+        print(
+            f"local bus on {broker.channel}; use --bus local -c {broker.channel}; Ctrl-C to stop",
+            file=sys.stderr,
+        )
         broker.serve_forever()
     except KeyboardInterrupt:
         pass

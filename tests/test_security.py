@@ -91,8 +91,8 @@ def test_hil_bus_listens_on_loopback_only() -> None:
         assert socks and all(_loopback(addr) for _, addr, _, _ in socks), socks
     finally:
         proc.terminate()
-        proc.communicate(timeout=20)
-    assert proc.returncode == 0
+        _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err  # a stop is the normal end of a bus, not an interruption
 
 
 @pytest.mark.realtime
