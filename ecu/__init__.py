@@ -11,6 +11,7 @@ from ecu.base import (
     Command,
     Controller,
     Measurement,
+    controller_defaults,
     controller_names,
     make_controller,
 )
@@ -18,5 +19,5 @@ from ecu.calibration import CalibrationTable
 
 __all__ = [
     "ECU_PERIOD", "I_MAX", "MODE_CURRENT", "MODE_OFF", "MODE_PWM", "SAFE_COMMAND", "CalibrationTable",
-    "Command", "Controller", "Measurement", "controller_names", "make_controller",
+    "Command", "Controller", "Measurement", "controller_defaults", "controller_names", "make_controller",
 ]

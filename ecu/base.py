@@ -13,12 +13,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from hil.errors import ConfigError
+from core.command import SAFE_COMMAND as SAFE_COMMAND  # re-exported: the safe state is a law's too
+from core.command import ValveCommand, ValveMode
+from core.errors import ConfigError
 
 ECU_PERIOD = 0.01  #: control period [s]
 I_MAX = 1.5  #: largest coil current a controller may command [A]
 
-MODE_OFF, MODE_CURRENT, MODE_PWM = 0, 1, 2
+MODE_OFF, MODE_CURRENT, MODE_PWM = ValveMode.OFF, ValveMode.CURRENT, ValveMode.PWM
 
 
 @dataclass(frozen=True)
@@ -34,16 +36,8 @@ class Measurement:
     pw_ref_rate: float | None = None
 
 
-@dataclass(frozen=True)
-class Command:
-    """Valve command for one channel: mode (0 off, 1 current, 2 PWM), current [A], PWM duty (0..1)."""
-
-    mode: int
-    current: float
-    duty: float = 0.0
-
-
-SAFE_COMMAND = Command(MODE_OFF, 0.0, 0.0)
+#: a law's output: the valve command of :mod:`core.command`, the same type the plant's driver takes
+Command = ValveCommand
 
 
 class Controller(ABC):
@@ -116,6 +110,12 @@ def register(cls: type[Controller]) -> type[Controller]:
 
 def controller_names() -> list[str]:
     return list(_REGISTRY)
+
+
+def controller_defaults(name: str) -> dict[str, float]:
+    """The tunable parameters of a registered law and their defaults (empty for an unknown name)."""
+    factory = _REGISTRY.get(name)
+    return dict(getattr(factory, "defaults", {}))
 
 
 def make_controller(name: str, **kwargs: Any) -> Controller:

@@ -1,6 +1,6 @@
 """The current <-> pressure-drop table of eq (21), derived from a sweep of a valve (Figs 7 and 14).
 
-The sweep itself (run a plant at fixed currents, read the settled drop) lives in hil.lockstep; this module
+The sweep itself (run a plant at fixed currents, read the settled drop) lives in hil.sim.lockstep; this module
 only fits and interpolates the table, so it is pure.
 """
 
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.errors import ConfigError
+from core.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -57,8 +57,8 @@ class CalibrationTable:
 
 #: The packaged nominal table: the calibration sweep of the reference valve (valve 1 of the paper, Table 1
 #: parameters, 20 degC), as the paper's rig used one table measured on valve 1 for every channel. The points
-#: were measured on the emulated valve 1 by the offline sweep (``hil.experiments.calibrate(VALVE1,
-#: hil.paper.SWEEP_CURRENTS)``: fixed current, master ramp to 6 MPa, settled drop as the sensors read it);
+#: were measured on the emulated valve 1 by the offline sweep (``hil.sim.experiments.calibrate(VALVE1,
+#: hil.analysis.paper.SWEEP_CURRENTS)``: fixed current, master ramp to 6 MPa, settled drop as the sensors read it);
 #: they are data here so that the ECU never needs the plant's parameters. The fitted line is 43.46 mA/MPa
 #: and 85.79 mA. ``tests/test_ecu.py`` checks they still match that sweep.
 NOMINAL_POINTS: tuple[tuple[float, float], ...] = (

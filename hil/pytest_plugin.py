@@ -1,7 +1,7 @@
-"""pytest fixtures for assertions on candump logs (see hil.candump).
+"""pytest fixtures for assertions on candump logs (see hil.analysis.candump).
 
 pytest loads this module through the ``pytest11`` entry point ``hil_candump`` once brake-hil is installed
-(``pip install -e .``); nothing needs to list it in ``pytest_plugins``. hil.candump (numpy, python-can,
+(``pip install -e .``); nothing needs to list it in ``pytest_plugins``. hil.analysis.candump (numpy, python-can,
 cantools) is imported only when a fixture is used, so the plugin costs nothing in sessions that do not.
 
 Fixtures:
@@ -9,7 +9,7 @@ Fixtures:
 * ``candump_log(path, dbc=None) -> Log``: load and decode a ``candump -L`` log; a relative ``path`` is
   taken relative to the directory of the requesting test file, so ``candump_log("data/run.log")`` works
   from any working directory;
-* ``hil_assert``: :class:`hil.candump.Assertions`, the assertions as methods, e.g.
+* ``hil_assert``: :class:`hil.analysis.candump.Assertions`, the assertions as methods, e.g.
   ``hil_assert.assert_cycle_time(log, "PlantPressures", 0.001)``;
 * ``hil_stack(controller="smc-lpd", scenario="tracking", duration=2.0, lockstep=True, faults=None) -> Log``:
   run a whole stack (plant, ECU, recorder; in simulated time, or as real processes on the default bus with
@@ -27,13 +27,13 @@ from typing import TYPE_CHECKING, Any
 import pytest
 
 if TYPE_CHECKING:
-    from hil.candump import Assertions, Log
+    from hil.analysis.candump import Assertions, Log
 
 
 @pytest.fixture
 def candump_log(request: pytest.FixtureRequest) -> Callable[..., Log]:
-    """Factory: ``candump_log(path, dbc=None)`` returns the decoded :class:`hil.candump.Log`."""
-    from hil.candump import load_log
+    """Factory: ``candump_log(path, dbc=None)`` returns the decoded :class:`hil.analysis.candump.Log`."""
+    from hil.analysis.candump import load_log
 
     base = Path(request.path).parent
 
@@ -48,8 +48,8 @@ def candump_log(request: pytest.FixtureRequest) -> Callable[..., Log]:
 
 @pytest.fixture
 def hil_assert() -> Assertions:
-    """The hil.candump assertions and measurements as methods of one object."""
-    from hil.candump import Assertions
+    """The hil.analysis.candump assertions and measurements as methods of one object."""
+    from hil.analysis.candump import Assertions
 
     return Assertions()
 
@@ -59,8 +59,8 @@ def hil_stack(tmp_path: Path) -> Any:
     """Factory: run plant + ECU + recorder and return the decoded log of the run (see module docstring)."""
     import multiprocessing
 
-    from hil.candump import load_log
-    from hil.runner import run
+    from hil.analysis.candump import load_log
+    from hil.run.runner import run
     from hil.scenarios import scenario
 
     runs = 0

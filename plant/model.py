@@ -15,38 +15,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum
 
 import numpy as np
 
-from hil.errors import ConfigError
+from core.command import SAFE_COMMAND, ValveCommand, ValveMode
+from core.errors import ConfigError
 from plant.hydraulics import ChannelConstants, flow, seat_force
 from plant.params import PlantConfig
 from plant.profiles import Profile
 
-
-class ValveMode(IntEnum):
-    """How the driver energises a channel's coil (values match the DBC's ValveMode signal)."""
-
-    OFF = 0
-    CURRENT = 1
-    PWM = 2
-
-
-@dataclass(frozen=True)
-class ValveCommand:
-    """One channel's command: mode, coil current [A] (the on-current in PWM mode), PWM duty 0..1."""
-
-    mode: ValveMode = ValveMode.OFF
-    current: float = 0.0
-    duty: float = 0.0
-
-    @staticmethod
-    def current_mode(current: float) -> ValveCommand:
-        return ValveCommand(ValveMode.CURRENT, current, 0.0)
-
-
-OFF = ValveCommand()
+OFF = SAFE_COMMAND  #: every channel de-energised
 
 
 @dataclass(slots=True)

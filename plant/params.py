@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from hil.errors import ConfigError
+from core.errors import ConfigError
 
 
 @dataclass(frozen=True)

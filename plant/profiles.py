@@ -11,7 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from hil.errors import ConfigError
+from core.errors import ConfigError
 
 _SHAPES = ("linear", "smooth", "step")
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import main
-from hil.codec import default_dbc_path
+from hil.wire.codec import default_dbc_path
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = default_dbc_path().read_text(encoding="cp1252")

@@ -21,15 +21,15 @@ from typing import Any
 import can
 import pytest
 
-import hil.faults as faults_mod
-from hil.codec import Codec, load_database
+import hil.run.faults as faults_mod
+from hil.bus.sim import SimHub
 from hil.errors import ConfigError
-from hil.faults import Fault, FaultBus, FaultError, FaultSchedule, InjectionLog, SensorFaults
-from hil.simbus import SimHub
+from hil.run.faults import Fault, FaultBus, FaultError, FaultSchedule, InjectionLog, SensorFaults
+from hil.wire.codec import Codec, load_database
 
 ROOT = Path(__file__).resolve().parents[1]
 CODEC = Codec(load_database())
-LIMIT = 100_000  # hil.faults.MAX_EVENTS, the limit the issue asked for
+LIMIT = 100_000  # hil.run.faults.MAX_EVENTS, the limit the issue asked for
 
 
 def _limits() -> None:
@@ -78,7 +78,7 @@ class _InlinePool:
 
 
 def test_campaign_jobs_are_capped_at_the_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hil.campaign import run_campaign
+    from hil.analysis.campaign import run_campaign
 
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
     monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _InlinePool)
@@ -272,7 +272,7 @@ def test_a_sensor_fault_on_a_channel_the_scenario_lacks_is_refused() -> None:
 
 
 def test_run_refuses_a_sensor_fault_on_a_channel_the_scenario_lacks(tmp_path: Path) -> None:
-    """Needs hil/runner.py's run() to call ``faults.validate(codec, channels=sc.channels)``."""
+    """Needs hil/run/runner.py's run() to call ``faults.validate(codec, channels=sc.channels)``."""
     path = tmp_path / "f.toml"
     path.write_text('[[fault]]\nkind = "sensor_bias"\nchannel = 3\nvalue = 1.0\nat = 0.05\n')
     res = _hil("run", "--lockstep", "--scenario", "tracking-1ch", "--faults", str(path), "--duration", "0.1",
@@ -281,11 +281,11 @@ def test_run_refuses_a_sensor_fault_on_a_channel_the_scenario_lacks(tmp_path: Pa
 
 
 def test_campaign_refuses_too_few_samples_instead_of_rmse_zero() -> None:
-    from hil.campaign import run_campaign, run_controller
+    from hil.analysis.campaign import run_campaign, run_controller
 
     with pytest.raises(ConfigError, match="at least 10"):
         run_campaign(1, ["pwm"], duration=0.05, progress=False)
-    from hil.campaign import draw_valves
+    from hil.analysis.campaign import draw_valves
 
     valves, temps = draw_valves(1, 0)
     with pytest.raises(ConfigError, match="tracking sample"):

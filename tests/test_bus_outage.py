@@ -21,13 +21,13 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.localbus import INTERFACE, MAX_CLIENTS, MAX_RATE_FPS, NOTICE_ID, RECORD, Broker, LocalBus, dead_reason
+from hil.bus.local import INTERFACE, MAX_CLIENTS, MAX_RATE_FPS, NOTICE_ID, RECORD, Broker, LocalBus, dead_reason
 
 ROOT = Path(__file__).resolve().parents[1]
 
 BROKER_SCRIPT = (
     "import sys\n"
-    "from hil.localbus import Broker\n"
+    "from hil.bus.local import Broker\n"
     "b = Broker(port=int(sys.argv[1]))\n"
     "print(b.channel, flush=True)\n"
     "b.serve_forever()\n"

@@ -26,14 +26,15 @@ from pathlib import Path
 import pytest
 from support import marked_pids
 
-from hil.calibrate import CalibrateNode, CalibrationAborted, fit_channels
-from hil.codec import Codec, load_database
+from hil.bus.sim import SimHub
 from hil.errors import BusError, ConfigError
-from hil.simbus import SimHub
+from hil.run.calibrate import CalibrateNode, CalibrationAborted, fit_channels
+from hil.wire.codec import Codec, load_database
 
 ROOT = Path(__file__).resolve().parents[1]
 # `hil calibrate` is the ECU side: it runs here with the plant's and the rig's modules unimportable
-_FORBIDDEN = ("plant", "hil.scenarios", "hil.rig", "hil.lockstep", "hil.experiments", "hil.paper")
+_FORBIDDEN = ("plant", "hil.scenarios", "hil.nodes.rig", "hil.sim.lockstep", "hil.sim.experiments",
+              "hil.analysis.paper")
 _ECU_SIDE = (
     "import sys\n"
     "class _Block:\n"
@@ -52,7 +53,7 @@ OFFSET_TOL_MA = 3.0  # the issue's criterion
 
 def eq21(name: str) -> tuple[float, float]:
     """Eq (21) for a valve preset: slope [mA/MPa] and offset [mA]."""
-    from plant.params import valve_preset  # the test may know the plant; hil.calibrate must not
+    from plant.params import valve_preset  # the test may know the plant; hil.run.calibrate must not
 
     v = valve_preset(name)
     return v.A_static / v.Ki * 1e9, v.preload_force / v.Ki * 1e3
@@ -75,7 +76,7 @@ def _lockstep(valves: tuple[str, ...], *, plant_until: float | None = None, plan
     from then on (its EcuStatusA still goes out).
     """
     from hil.nodes import EcuNode
-    from hil.rig import PlantNode
+    from hil.nodes.rig import PlantNode
     from hil.scenarios import scenario
 
     codec = Codec(load_database())
@@ -174,9 +175,9 @@ def test_bad_options_are_one_line_errors_before_the_bus(tmp_path: Path, capsys: 
 
 
 def test_calibrate_imports_nothing_of_the_plant() -> None:
-    code = ("import argparse, sys, hil.calibrate; hil.calibrate.add_subparser(argparse.ArgumentParser()"
+    code = ("import argparse, sys, hil.cli.calibrate; hil.cli.calibrate.add_subparser(argparse.ArgumentParser()"
             ".add_subparsers()); "
-            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'plant' or m.startswith(('hil.rig', "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'plant' or m.startswith(('hil.nodes.rig', "
             "'hil.scenarios'))))")
     res = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -313,8 +314,8 @@ def test_calibration_over_can_matches_eq21(table: dict) -> None:
 
 def _tracking(procs: _Procs, ch: str, name: str, *ecu_extra: str) -> list[float]:
     """`hil plant --scenario tracking` + `hil ecu --controller ol-lpd` + `hil record`; RMSE per channel."""
-    from hil.candump import load_log
-    from hil.report import demand_tracking
+    from hil.analysis.candump import load_log
+    from hil.analysis.report import demand_tracking
 
     log_path = procs.tmp / f"{name}.log"
     rec = procs.start(f"record-{name}", "record", *_bus(ch), "--out", str(log_path))

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.campaign import draw_valves, run_campaign
+from hil.analysis.campaign import draw_valves, run_campaign
 from hil.cli import main
 from plant import VALVE1
 

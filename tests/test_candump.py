@@ -10,8 +10,8 @@ import can
 import numpy as np
 import pytest
 
-from hil import candump
-from hil.candump import (
+from hil.analysis import candump
+from hil.analysis.candump import (
     CAN_EFF_FLAG,
     assert_cycle_time,
     assert_latency,
@@ -25,8 +25,8 @@ from hil.candump import (
     open_writer,
     tracking_rmse,
 )
-from hil.codec import Codec, load_database
 from hil.errors import LogError
+from hil.wire.codec import Codec, load_database
 
 DATA = Path(__file__).parent / "data"
 SAMPLE = DATA / "sample_candump.log"

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil import e2e
-from hil.codec import E2E_SIGNALS, Codec, benchmark, load_database
 from hil.errors import CodecError, DbcError, HilError
+from hil.wire import e2e
+from hil.wire.codec import E2E_SIGNALS, Codec, benchmark, load_database
 
 DB = load_database()
 CODEC = Codec(DB)

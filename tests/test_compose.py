@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from hil.candump import load_log
+from hil.analysis.candump import load_log
 from hil.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]

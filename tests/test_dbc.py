@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 from cantools.database.can import Database
 
-from hil.busload import bus_load, format_budget, worst_case_frame_bits
-from hil.codec import E2E_SIGNALS, REQUIRED_SIGNALS, default_dbc_path, load_database
 from hil.errors import ConfigError, DbcError
+from hil.wire.busload import bus_load, format_budget, worst_case_frame_bits
+from hil.wire.codec import E2E_SIGNALS, REQUIRED_SIGNALS, default_dbc_path, load_database
 
 # message: (frame ID, sender, cycle time ms)
 MESSAGES = {
@@ -217,7 +217,7 @@ BROKEN = {
         lambda t: _section(
             t, "BO_ 528 EcuStatusA", "SG_ AliveCounter : 52|4@1+", "SG_ AliveCounter : 40|4@1+"
         ),
-        "message 'EcuStatusA' E2E signal 'AliveCounter' is 40|4; hil.e2e expects 52|4@1+ (1,0)",
+        "message 'EcuStatusA' E2E signal 'AliveCounter' is 40|4; hil.wire.e2e expects 52|4@1+ (1,0)",
     ),
     "big endian": (
         lambda t: _replace(t, "SG_ MasterPressure : 0|12@1+", "SG_ MasterPressure : 7|12@0+"),
@@ -298,7 +298,7 @@ def test_bus_load_channel_count(db: Database, channels: int) -> None:
 
 
 def test_the_calibration_option_check_matches_the_dbc() -> None:
-    from hil.calibrate import _I_MAX_MA
-    from hil.codec import Codec
+    from hil.run.calibrate import _I_MAX_MA
+    from hil.wire.codec import Codec
 
     assert _I_MAX_MA == Codec(load_database()).signal_range("ValveCommandA", "CoilCurrentCmd1")[1]

@@ -7,8 +7,8 @@ from crccheck.crc import Crc8SaeJ1850
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hil import e2e
 from hil.errors import CodecError, HilError
+from hil.wire import e2e
 
 
 def _bitwise_crc(data: bytes) -> int:

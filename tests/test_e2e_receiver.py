@@ -5,8 +5,8 @@ from __future__ import annotations
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.e2e import protect
-from hil.e2e_receiver import E2EReceiver, SmState, Status
+from hil.wire.e2e import protect
+from hil.wire.e2e_receiver import E2EReceiver, SmState, Status
 
 FID = 0x100
 
@@ -72,6 +72,6 @@ def test_random_traffic_never_crashes_and_bad_frames_never_pass(events: list) ->
         if used:
             assert rx.status in (Status.OK, Status.OKSOMELOST) and rx.state == SmState.VALID
             assert ev is not None and len(ev) == 8
-            from hil.e2e import crc_ok
+            from hil.wire.e2e import crc_ok
 
             assert crc_ok(FID, ev)

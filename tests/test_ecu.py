@@ -19,7 +19,7 @@ from ecu import (
 from ecu.calibration import nominal
 from ecu.lpd import default_table
 from hil.errors import ConfigError
-from hil.experiments import calibrate
+from hil.sim.experiments import calibrate
 from plant import VALVE1
 
 MPA = 1e6
@@ -59,8 +59,8 @@ def test_ol_lpd_is_eq21() -> None:
 
 def test_nominal_table_is_still_valve1s_sweep() -> None:
     """The data in ecu.calibration came from the offline sweep; it must match the plant as it is now."""
-    from hil.experiments import calibrate
-    from hil.paper import SWEEP_CURRENTS
+    from hil.analysis.paper import SWEEP_CURRENTS
+    from hil.sim.experiments import calibrate
 
     swept = calibrate(VALVE1, SWEEP_CURRENTS)
     table = nominal()

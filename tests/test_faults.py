@@ -8,13 +8,14 @@ from pathlib import Path
 import can
 import pytest
 
-from hil import e2e
-from hil.candump import load_log
-from hil.codec import Codec, load_database
-from hil.faults import Fault, FaultBus, FaultError, FaultSchedule, InjectionLog, SensorFaults, load_injections
-from hil.runner import run, run_lockstep
+from hil.analysis.candump import load_log
+from hil.bus.sim import SimHub
+from hil.run.faults import Fault, FaultBus, FaultError, FaultSchedule, InjectionLog, SensorFaults, load_injections
+from hil.run.lockstep import run_lockstep
+from hil.run.runner import run
 from hil.scenarios import scenario
-from hil.simbus import SimHub
+from hil.wire import e2e
+from hil.wire.codec import Codec, load_database
 
 CODEC = Codec(load_database())
 PP = CODEC.frame_id("PlantPressures")
@@ -360,7 +361,9 @@ def test_run_writes_faults_and_events_and_e2e_blocks(tmp_path: Path) -> None:
 
 @pytest.mark.realtime
 def test_faults_in_a_real_time_run_with_an_ecu_restart(tmp_path: Path) -> None:
-    from hil.runner import RunOptions, resolve_bus, run_realtime
+    from hil.run.buses import resolve_bus
+    from hil.run.children import RunOptions
+    from hil.run.realtime import run_realtime
 
     sched = FaultSchedule.of(
         Fault("corrupt_crc", at=0.5, message="PlantPressures"),

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import main
-from hil.faultmatrix import CASES, frame_accounting
+from hil.run.faultmatrix import CASES, frame_accounting
 
 KEYS = {"fault", "injected", "detected", "reaction_ms", "lost_frames", "outcome"}
 
@@ -69,7 +69,7 @@ def test_no_frame_lost_beyond_the_injected(matrix: tuple[dict, str]) -> None:
 
 
 def test_frame_accounting_on_a_clean_log() -> None:
-    from hil.candump import load_log
+    from hil.analysis.candump import load_log
 
     log = load_log(Path(__file__).parent / "data" / "sample_candump.log")
     acc = frame_accounting(log)

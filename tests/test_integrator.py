@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from hil.experiments import ramp_to
+from hil.sim.experiments import ramp_to
 from plant import Plant, PlantConfig, ValveCommand
 from plant.hydraulics import derivatives
 

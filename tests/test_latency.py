@@ -1,11 +1,11 @@
-"""The e2e latency join (hil.latency.join_e2e) on synthetic stamps with known answers, and StampingBus."""
+"""The e2e latency join (hil.analysis.latency.join_e2e) on synthetic stamps with known answers, and StampingBus."""
 
 from __future__ import annotations
 
 import can
 import numpy as np
 
-from hil.latency import COUNTERS, StampingBus, alive_counter, join_e2e
+from hil.analysis.latency import COUNTERS, StampingBus, alive_counter, join_e2e
 
 MS = 1_000_000  # ns
 
@@ -106,7 +106,7 @@ def test_stamping_bus_records_counters_and_the_answered_sample() -> None:
 
 
 def test_machine_watch_reports_others_share_and_realtime_processes() -> None:
-    from hil.latency import MachineWatch
+    from hil.analysis.latency import MachineWatch
 
     watch = MachineWatch(poll_s=0.05)
     sum(i * i for i in range(200_000))  # our own CPU does not count as others'

@@ -8,8 +8,8 @@ import time
 import can
 import pytest
 
+from hil.bus.local import INTERFACE, RECORD, Broker, LocalBus, dead_reason, parse_channel
 from hil.errors import ConfigError
-from hil.localbus import INTERFACE, RECORD, Broker, LocalBus, dead_reason, parse_channel
 
 
 @pytest.fixture
@@ -138,7 +138,7 @@ def test_registered_with_python_can() -> None:
 
 
 def test_bus_choice(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
-    from hil import runner
+    from hil.run import buses as runner
 
     monkeypatch.setattr(runner, "VCAN_SYS", tmp_path / "absent")
     spec = runner.resolve_bus()

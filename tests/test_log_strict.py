@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.candump import (
+from hil.analysis.candump import (
     CAN_EFF_FLAG,
     assert_cycle_time,
     assert_latency,
@@ -31,9 +31,9 @@ from hil.candump import (
     tracking_rmse,
 )
 from hil.cli import main
-from hil.codec import Codec, load_database
-from hil.e2e import next_counter
 from hil.errors import LogError
+from hil.wire.codec import Codec, load_database
+from hil.wire.e2e import next_counter
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLE = ROOT / "tests" / "data" / "sample_candump.log"
@@ -280,8 +280,8 @@ def test_a_10_mb_single_line_is_refused_after_a_bounded_read(tmp_path: Path) -> 
 
 _MEASURE = """
 import resource, sys
-from hil.candump import load_log
-from hil.codec import Codec, load_database
+from hil.analysis.candump import load_log
+from hil.wire.codec import Codec, load_database
 codec = Codec(load_database())
 load_log(sys.argv[2], codec)  # warm up: lazily built tables, first allocations
 with open("/proc/self/statm") as statm:  # resident now (pages); the peak so far may be higher: conservative

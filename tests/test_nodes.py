@@ -10,10 +10,10 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.codec import Codec, load_database
 from hil.nodes import EcuNode, PlantNode
-from hil.runner import run_lockstep
+from hil.run.lockstep import run_lockstep
 from hil.scenarios import scenario
+from hil.wire.codec import Codec, load_database
 
 CODEC = Codec(load_database())
 
@@ -144,8 +144,8 @@ def test_plant_integrates_skipped_ticks_and_keeps_its_clock() -> None:
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from hil import e2e  # noqa: E402
-from hil.simbus import SimHub  # noqa: E402
+from hil.bus.sim import SimHub  # noqa: E402
+from hil.wire import e2e  # noqa: E402
 
 _RANDOM_FRAME = st.tuples(
     st.just("random"),
@@ -362,7 +362,7 @@ def test_a_stall_of_the_plant_itself_is_not_a_command_timeout() -> None:
 
 def test_demand_loss_is_a_safe_state_and_the_ecu_resumes() -> None:
     """A demand that stops is handled as lost sensors: 0 mA, EcuFaults bit 4, then back on valid frames."""
-    from hil.nodes import FAULT_DEMAND_LOST, STATE_RUN, STATE_SAFE
+    from hil.nodes.base import FAULT_DEMAND_LOST, STATE_RUN, STATE_SAFE
 
     hub = SimHub()
     with hub.bus() as ebus, hub.bus() as tx:

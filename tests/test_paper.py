@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from hil.analysis.paper import EXPERIMENTS
 from hil.cli import main
-from hil.paper import EXPERIMENTS
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hil.errors import ConfigError
-from hil.experiments import fixed_current, ramp_to, sweep
+from hil.sim.experiments import fixed_current, ramp_to, sweep
 from plant import VALVE1, Plant, PlantConfig, Profile, ValveCommand, valve_preset
 from plant.params import SensorParams
 

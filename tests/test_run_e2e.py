@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from support import marked_pids
 
-from hil.codec import default_dbc_path
+from hil.wire.codec import default_dbc_path
 
 ROOT = Path(__file__).resolve().parents[1]
 VCAN = Path("/sys/class/net/vcan0").exists()
@@ -142,8 +142,8 @@ def test_ctrl_c_stops_every_process_and_keeps_the_log(tmp_path: Path) -> None:
     import signal
     import time
 
-    from hil.candump import load_log
-    from hil.faults import load_injections
+    from hil.analysis.candump import load_log
+    from hil.run.faults import load_injections
 
     faults = tmp_path / "faults.toml"
     faults.write_text(INTERRUPT_FAULTS)
@@ -185,7 +185,7 @@ def test_ctrl_c_stops_every_process_and_keeps_the_log(tmp_path: Path) -> None:
 
 @pytest.mark.realtime
 def test_standalone_plant_and_ecu_on_a_local_bus(tmp_path: Path) -> None:
-    from hil.localbus import Broker
+    from hil.bus.local import Broker
 
     env = {**os.environ, "PYTHONPATH": str(ROOT), "HIL_NO_FIFO": "1"}
     with Broker().start() as broker:

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from support import marked_pids
 
-from hil.localbus import RECORD, Broker, LocalBus
+from hil.bus.local import RECORD, Broker, LocalBus
 
 ROOT = Path(__file__).resolve().parents[1]
 LISTEN = "0A"  # TCP state of a listening socket in /proc/net/tcp*

@@ -20,14 +20,14 @@ import numpy as np
 import pytest
 from support import marked_pids
 
-from hil.candump import load_log
-from hil.report import demand_tracking
+from hil.analysis.candump import load_log
+from hil.analysis.report import demand_tracking
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
 
 # Modules the ECU's code path must never load: the scenario, the rig, the plant model and its parameters.
-FORBIDDEN = ("plant", "hil.scenarios", "hil.rig", "hil.lockstep", "hil.experiments", "hil.paper")
+FORBIDDEN = ("plant", "hil.scenarios", "hil.nodes.rig", "hil.sim.lockstep", "hil.sim.experiments", "hil.analysis.paper")
 _BLOCKER = (
     "import sys\n"
     "class _Block:\n"

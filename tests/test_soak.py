@@ -8,9 +8,9 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.codec import Codec, load_database
-from hil.nodes import SOAK_IDS
-from hil.soak import SequenceChecker, run_soak, totals
+from hil.nodes.base import SOAK_IDS
+from hil.run.soak import SequenceChecker, run_soak, totals
+from hil.wire.codec import Codec, load_database
 
 CODEC = Codec(load_database())
 

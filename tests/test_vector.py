@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hil.campaign import draw_valves
-from hil.experiments import ramp_to
+from hil.analysis.campaign import draw_valves
+from hil.sim.experiments import ramp_to
 from plant import Plant, PlantConfig, Profile, ValveCommand, ValveMode, valve_preset
 from plant.vector import VectorChannels
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from support import marked_pids
 
-from hil.verdict import EXIT_CODES, judge, worst
+from hil.run.verdict import EXIT_CODES, judge, worst
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,7 +15,7 @@ What the log contains, so tests can state expectations:
 * valve 1 is Off until t = 0.1 s, then in Current mode at 800 mA; its coil current follows with a 3 ms time
   constant, so CoilCurrent1 (sampled by PlantStatusA) first exceeds 400 mA at t = 0.1052 s.
 
-Times in the log are absolute (epoch 1 700 000 000 s); hil.candump makes them relative to the first frame,
+Times in the log are absolute (epoch 1 700 000 000 s); hil.analysis.candump makes them relative to the first frame,
 which is at START exactly, so relative times equal the times above.
 """
 
@@ -28,9 +28,9 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.candump import open_writer
-from hil.codec import Codec, load_database
-from hil.e2e import next_counter
+from hil.analysis.candump import open_writer
+from hil.wire.codec import Codec, load_database
+from hil.wire.e2e import next_counter
 
 START = 1_700_000_000.0
 DURATION = 0.5

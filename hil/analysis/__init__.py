@@ -1,0 +1,2 @@
+"""After a run: the strict log reader and assertions, reports, latency, benchmarks, the valve campaign,
+the paper's figures."""

@@ -1,0 +1,78 @@
+"""The `hil` command line: one subcommand per module, errors as `error: ...` and exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from hil.errors import HilError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the project's error format: one line, `error: ...`, exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"error: {self.prog}: {message} (see `{self.prog} --help`)\n")
+
+
+#: every subcommand and the module under ``hil.cli`` that defines it (with ``add_subparser``). Only the
+#: module of the command asked for is imported (all of them for ``hil --help``), so that ``hil ecu`` runs
+#: without the plant's code: a real ECU knows nothing of the rig.
+COMMANDS = {
+    "run": "run", "plant": "node", "ecu": "node", "record": "record", "bus": "bus", "vcan": "bus",
+    "check-log": "check_log", "faults": "faults", "soak": "soak", "calibrate": "calibrate", "paper": "paper",
+    "bench": "bench", "campaign": "campaign",
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The full parser, or (``command`` given and known) the parser of that command's module only."""
+    import importlib
+
+    parser = _Parser(prog="hil", description="Brake-pressure HIL emulator over CAN.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+    wanted = [COMMANDS[command]] if command in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
+    for module in wanted:
+        importlib.import_module(f"hil.cli.{module}").add_subparser(sub)
+    return parser
+
+
+def _sigterm_is_an_interrupt() -> None:
+    """SIGTERM (docker stop, kill, timeout) ends any command as Ctrl-C does, from the first line on."""
+    import signal
+
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:  # not the main thread (main() called from a thread): leave the default
+        pass
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    _sigterm_is_an_interrupt()
+    try:
+        parser = build_parser(command)  # imports most of the package: a Ctrl-C here is an interrupt too
+        args = parser.parse_args(argv)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    try:
+        return int(args.func(args) or 0)
+    except HilError as err:
+        if args.debug:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,40 @@
+"""`hil campaign`: every controller over many drawn valves."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from ecu import make_controller
+from hil.analysis.campaign import effective_jobs, run_campaign
+
+
+def add_subparser(subparsers: Any) -> None:
+    p = subparsers.add_parser("campaign", help="Monte Carlo tolerance campaign on the vectorised plant")
+    p.add_argument("--valves", type=int, default=1000, help="number of valves to draw (default 1000)")
+    p.add_argument("--controllers", default="pwm,ol-lpd,smc,smc-lpd", help="comma-separated controllers")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=6.0, help="simulated seconds per valve (default 6)")
+    p.add_argument("--out", default="out/campaign", help="output folder (default out/campaign)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="processes for the controllers (default: one per CPU, at most one per controller)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_main)
+
+def cmd_main(args: argparse.Namespace) -> int:
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    for c in controllers:
+        make_controller(c)  # fails early with the list of known names
+    _, note = effective_jobs(args.jobs, controllers)
+    if note:
+        print(f"note: {note}", file=sys.stderr)
+    res = run_campaign(args.valves, controllers, args.seed, args.duration, args.out,
+                       progress=not args.no_progress, jobs=args.jobs)
+    print(f"{'controller':<12}{'mean':>10}{'median':>10}{'p95':>10}{'max':>10}   RMSE [MPa]")
+    for c, r in res["controllers"].items():
+        print(f"{c:<12}{r['rmse_MPa_mean']:>10.4f}{r['rmse_MPa_median']:>10.4f}{r['rmse_MPa_p95']:>10.4f}"
+              f"{r['rmse_MPa_max']:>10.4f}")
+    print(f"{args.valves} valves x {len(controllers)} controllers in {res['elapsed_s']:.1f} s "
+          f"({res['jobs']} process{'es' if res['jobs'] > 1 else ''}) -> {args.out}")
+    return 0

@@ -1,0 +1,102 @@
+"""`hil check-log`: a candump -L log read strictly and judged."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from hil.cli.common import MAX_CHANNELS, dbc_path
+from hil.errors import ConfigError
+
+
+def add_subparser(sub: Any) -> None:
+    p = sub.add_parser("check-log", help="read a candump -L log: frames, E2E failures, lost frames, unknown IDs")
+    p.add_argument("log", help="candump -L log file")
+    p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc)")
+    p.add_argument("--channels", type=int,
+                   help="channels to judge tracking on (default: those the rig sent a non-zero demand for)")
+    p.set_defaults(func=cmd_check_log)
+
+
+def cmd_check_log(args: argparse.Namespace) -> int:
+    """Summarise a candump log: frames per message, CRC failures, lost frames, unknown IDs, error frames.
+
+    Exit 0 only for a clean log; 1 when it has problems (malformed or cut-short lines, time out of order,
+    several channels, FD frames, undecodable frames, CRC failures, frames missing by the alive counters, gaps
+    longer than the counter can count (14 cycles): listed under ``problems``, verdict
+    ``problems``); 2 (a HilError) when it cannot be read at all.
+    """
+    from hil.analysis.candump import load_log
+    from hil.run.faultmatrix import frame_accounting
+
+    dbc = dbc_path(args)
+    log = load_log(args.log, dbc, strict=False)  # every malformed line a problem, not the end of the read
+    acc = frame_accounting(log, clock=False)  # any log: a sender's overrun is a gap, not a loss
+    import numpy as np
+
+    from hil.wire import e2e
+    from hil.wire.codec import Codec, load_database
+
+    codec = Codec(load_database(dbc))
+    codec_cycle = {n: codec.cycle_time_s(n) for n in codec.message_names}
+    out = {
+        "log": str(args.log),
+        "channel": log.channel,
+        "frames": len(log.frames),
+        "duration_s": round(log.duration, 6),
+        "by_message": acc["by_message"],
+        "lost_by_counter": acc["lost"],
+        "gaps_over_7_cycles": acc["long_gaps"],
+        "duplicated": acc["duplicated"],
+        "reordered": acc["reordered"],
+        "crc_failures": len(log.crc_failures),
+        "undecodable": len(log.undecodable),
+        "unknown_ids": [hex(i) for i in log.unknown_ids],
+        "error_frames": len(log.error_frames),
+    }
+    from hil.analysis.report import demand_tracking
+
+    channels = args.channels
+    if channels is None:
+        channels = 1
+        if log.counts().get("BrakePressureDemand"):
+            for ch in range(1, MAX_CHANNELS + 1):
+                if (log.series(f"PressureDemand{ch}")[1] > 0).any():
+                    channels = ch
+    if not 1 <= channels <= MAX_CHANNELS:
+        raise ConfigError(f"--channels {channels}: give 1..{MAX_CHANNELS}")
+    # None: the log has no running scenario's demand, or (a problem below) its time runs backwards
+    out["tracking"] = None if log.out_of_order else demand_tracking(log, channels)
+    problems = list(log.problems)
+    from hil.analysis.candump import Problem
+
+    for name, block in ([] if log.out_of_order else acc["by_message"].items()):
+        # (not judged on a log out of time order: that is its problem, and the counters' sequence means nothing)
+        # frames the alive counters prove missing, and gaps too long for a 4-bit counter to tell: either a
+        # sender that stopped or frames lost; the log alone cannot say which, so it is not a clean log
+        cycle = codec_cycle.get(name)
+        if block.get("lost"):
+            problems.append(Problem("lost", None, f"{name}: {block['lost']} frame(s) missing by the alive counter",
+                                    int(block["lost"])))
+        ts = log.messages(name)
+        if cycle and ts.size > 1:
+            # the 4-bit alive counter (0..14) counts up to 14 missing frames; past that it cannot tell a sender
+            # that paused from frames that were lost, so such a gap is a problem of the log
+            gaps = np.diff(ts)
+            blind = int(np.count_nonzero(gaps > (e2e.COUNTER_MAX + 0.5) * cycle))
+            if blind:
+                worst = int(np.argmax(gaps))
+                problems.append(Problem(
+                    "gap", None, f"{name}: {blind} gap(s) longer than {e2e.COUNTER_MAX} cycles of {cycle * 1e3:g} ms, "
+                    f"the longest {gaps[worst] * 1e3:.1f} ms at t={ts[worst]:.6f} s (frames lost, or the sender "
+                    "stopped: the alive counter cannot tell)", blind))
+    out["problems"] = [p.as_dict() for p in problems]
+    out["verdict"] = "problems" if problems else "ok"
+    print(json.dumps(out, indent=2))
+    for p in problems[:20]:
+        print(f"problem: {p.message}", file=sys.stderr)
+    if len(problems) > 20:
+        print(f"problem: ... {len(problems) - 20} more in the JSON", file=sys.stderr)
+    return 1 if problems else 0

@@ -1,0 +1,165 @@
+"""`hil plant` (the rig: plant emulator and sequencer) and `hil ecu` (the ECU alone), one process each."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+from hil.cli.common import (
+    MAX_CHANNELS,
+    bus_options,
+    bus_spec,
+    dbc_path,
+    gains_from_args,
+    list_scenarios,
+    node_fault_schedule,
+    param_options,
+    pick_controllers,
+    positive_duration,
+    scenario_from_args,
+    scenario_options,
+    table_from_args,
+    term_as_interrupt,
+)
+from hil.errors import BusError, ConfigError
+
+
+def add_subparser(sub: Any) -> None:
+    p = sub.add_parser("plant", help="the rig: plant emulator and scenario sequencer (demand on the bus)")
+    scenario_options(p, "scenario seconds to run, counted from the scenario start (default: the scenario's)")
+    p.add_argument("--start", choices=("ecu", "now"), default="ecu",
+                   help="ecu: start the scenario clock at the first valid EcuStatusA (default); now: at once")
+    p.add_argument("--list-scenarios", action="store_true", help="list the built-in scenarios and exit")
+    p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the plant side's faults apply")
+    bus_options(p)
+    p.set_defaults(func=cmd_plant)
+
+    p = sub.add_parser("ecu", help="the ECU alone on a bus: tracks the BrakePressureDemand it receives")
+    p.add_argument("--controller", default="smc-lpd", help="controller name (default: smc-lpd)")
+    p.add_argument("--channels", type=int, default=4, help="valve channels the ECU drives, 1..4 (default: 4)")
+    p.add_argument("--table", metavar="TABLE.json",
+                   help="calibration table from `hil calibrate` (default: the packaged nominal table)")
+    param_options(p)
+    p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc); checked before anything runs")
+    p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the ECU side's faults apply")
+    p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
+    bus_options(p)
+    p.set_defaults(func=cmd_ecu)
+
+
+def _run_node(role: str, args: argparse.Namespace) -> int:
+    from hil.nodes import EcuNode
+    from hil.run.buses import open_bus
+    from hil.run.rt import PeriodicLoop
+    from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
+    from hil.wire.codec import Codec, load_database
+
+    node: Any
+    if role == "plant":
+        if args.list_scenarios:
+            return list_scenarios()
+        sc = scenario_from_args(args)
+        duration = positive_duration(args.duration, sc.duration)
+        controllers: list[str] = []
+    else:
+        controllers = pick_controllers(args.controller, allow_all=False)
+        duration = positive_duration(args.duration, None)
+        if not 1 <= args.channels <= MAX_CHANNELS:
+            raise ConfigError(f"--channels {args.channels}: the DBC carries 1..{MAX_CHANNELS}, e.g. --channels 3")
+        params = gains_from_args(args, controllers)
+        table, table_source = table_from_args(args, args.channels)
+    dbc = dbc_path(args)
+    faults = node_fault_schedule(args, dbc, role, sc.channels if role == "plant" else None)
+    spec = bus_spec(args, may_start_broker=False)
+    codec = Codec(load_database(dbc))
+    from hil.run.faults import FaultBus, InjectionLog, SensorFaults
+
+    bus_faults = faults.for_bus(role, codec) if faults is not None else []
+    inj = InjectionLog()
+    with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as raw_bus:
+        bus: Any = FaultBus(raw_bus, bus_faults, codec, inj, role) if bus_faults else raw_bus
+        if role == "plant":
+            from hil.nodes.rig import PlantNode
+
+            node = PlantNode(bus, codec, sc, start=args.start, duration=duration)
+            if faults is not None and faults.sensor():
+                node.sensor_hook = SensorFaults(faults.sensor(), inj, faults.seed)
+            period = PLANT_PERIOD
+            what = (f"rig: scenario {sc.name!r} ({sc.channels} channel(s), {duration:g} s"
+                    f"{', starts when the ECU is on the bus' if args.start == 'ecu' else ''})")
+        else:
+            node = EcuNode(bus, codec, args.channels, controllers[0], table=table, table_source=table_source,
+                           params=params)
+            period = ECU_PERIOD
+            what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
+        node.epoch = time.time()
+        inj.epoch = node.epoch
+        loop = PeriodicLoop(period, name=role)
+        print(f"{what}; on {spec.describe()}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        fbus = bus if isinstance(bus, FaultBus) else None
+
+        from hil.bus.local import dead_reason
+
+        gone: list[str] = []
+
+        def work(k: int, t: float) -> None:
+            if fbus is not None:
+                fbus.advance(t)
+            node.step(t)
+            if k % 10 == 0:
+                reason = dead_reason(raw_bus)  # the local bus gave up reconnecting (None on other interfaces)
+                if reason is not None:
+                    gone.append(reason)
+
+        ticks = None
+        if role == "ecu" and duration is not None:
+            ticks = int(round(duration / period))
+        interrupted = False
+        try:
+            loop.run(work, ticks=ticks,
+                     should_stop=(lambda: bool(gone) or node.finished) if role == "plant" else (lambda: bool(gone)))
+        except KeyboardInterrupt:
+            interrupted = True
+        stats = loop.stats()
+        stats["node"] = dict(node.stats)
+        stats["e2e"] = node.e2e_summary()
+        stats["safety"] = node.safety()
+        if role == "plant":
+            t_sc = node.scenario_time()
+            stats["scenario"] = {"name": sc.name, "source": sc.source, "duration_s": duration,
+                                 "started": node.start_tick is not None,
+                                 "scenario_time_s": None if t_sc is None else round(t_sc, 6),
+                                 "completed": bool(node.finished), "interrupted": interrupted}
+        else:
+            stats["table"] = node.table_source
+            stats["params"] = params
+        if inj.records:
+            stats["injections"] = len(inj.records)
+        link = getattr(raw_bus, "link_stats", None)
+        if callable(link):
+            stats["bus_link"] = link()
+    print(json.dumps(stats, indent=2))
+    if gone:
+        raise BusError(gone[0])
+    outages = int(stats.get("bus_link", {}).get("outages", 0) or 0)
+    if outages:
+        print(f"the bus was lost {outages} time(s) for {stats['bus_link'].get('outage_s', 0):.3f} s in all; "
+              "frames were not sent meanwhile (see bus_link)", file=sys.stderr)
+    if role == "plant" and not node.finished:
+        why = "it never started (no valid EcuStatusA seen)" if node.start_tick is None else \
+            f"stopped at scenario time {node.scenario_time():.3f} s of {duration:g} s"
+        print(f"scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
+        return 1
+    return 1 if outages else 0
+
+@term_as_interrupt
+def cmd_plant(args: argparse.Namespace) -> int:
+    return _run_node("plant", args)
+
+@term_as_interrupt
+def cmd_ecu(args: argparse.Namespace) -> int:
+    return _run_node("ecu", args)

@@ -1,0 +1,72 @@
+"""`hil record`: every frame on a bus into a candump -L log."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from hil.cli.common import bus_options, bus_spec, positive_duration, term_as_interrupt
+from hil.errors import BusError, ConfigError, HilError
+
+
+def add_subparser(sub: Any) -> None:
+    p = sub.add_parser("record", help="write every frame on a bus to a candump -L log until Ctrl-C")
+    p.add_argument("--out", default="candump.log", help="log file (default: ./candump.log)")
+    p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
+    bus_options(p)
+    p.set_defaults(func=cmd_record)
+
+
+@term_as_interrupt
+def cmd_record(args: argparse.Namespace) -> int:
+    import can
+
+    from hil.nodes import RecorderNode
+    from hil.run.buses import open_bus
+
+    duration = positive_duration(args.duration, None)
+    if not str(args.out).strip():
+        raise ConfigError("--out '': give a log file, e.g. --out run.log")
+    spec = bus_spec(args, may_start_broker=False)
+    out = Path(args.out)
+    if out.parent and not out.parent.exists():
+        raise ConfigError(f"--out {out}: directory {out.parent} does not exist; create it first")
+    with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
+        end = None if duration is None else time.monotonic() + duration
+        from hil.bus.local import dead_reason
+
+        try:
+            writer = can.CanutilsLogWriter(str(out), channel="vcan0")
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
+        rec = RecorderNode(bus, writer)
+        failure: HilError | None = None
+        try:
+            while end is None or time.monotonic() < end:
+                rec.drain(0.1)
+        except KeyboardInterrupt:
+            pass
+        except can.CanError as err:
+            failure = BusError(f"recording stopped after {rec.frames} frames: {dead_reason(bus) or err}")
+        except OSError as err:  # a full disk: what was written stays readable, whole lines but perhaps the last
+            failure = ConfigError(f"--out {out}: writing the log failed after {rec.frames} frames received "
+                                  f"({err.strerror or err}); the file keeps what was written before (the last "
+                                  "line may be cut); free space or choose another --out")
+        finally:
+            try:
+                writer.stop()
+            except OSError as err:
+                failure = failure or ConfigError(f"--out {out}: the log could not be completed ({err.strerror or err})")
+    print(f"{rec.frames} frames received -> {out}", file=sys.stderr)
+    if failure is not None:
+        raise failure
+    link = getattr(bus, "link_stats", None)
+    stats = link() if callable(link) else {}
+    if stats.get("outages"):
+        print(f"the bus was lost {stats['outages']} time(s) for {stats.get('outage_s', 0):.3f} s in all: the log "
+              "has a hole there (frames sent meanwhile were not recorded)", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,320 @@
+"""The plumbing every bus node shares: E2E receivers per consumed message, sending, draining, statistics.
+
+A node owns nothing but its state, a python-can bus and the codec; it never reads a clock. Whoever drives it
+supplies the time: :class:`hil.run.rt.PeriodicLoop` in a real-time process (``hil plant``, ``hil ecu``, ``hil
+run``), or a plain loop over simulated ticks (``hil run --lockstep``, ``hil faults``, the tests). The same
+classes, frame for frame, run in both.
+
+Frames (dbc/brake_hil.dbc): the plant sends PlantPressures every 1 ms, PlantStatusA(/B) every 10 ms (and at
+once when a channel's Deenergised/CommandTimeout flag changes) and AmbientTemperature every 100 ms; the ECU
+sends ValveCommandA(/B) and EcuStatusA(/B) every 10 ms. B frames exist only with three or more channels. The
+rig (:class:`hil.nodes.rig.PlantNode`, loaded by ``hil.nodes`` only when asked for, so the ECU runs without the
+plant) also sends BrakePressureDemand and BrakePressureDemandNext every 10 ms.
+
+Reception (docs/reliability.md): every received frame of a message a node consumes goes through that
+message's :class:`hil.wire.e2e_receiver.E2EReceiver`; a reception cycle that passes without a frame is fed as
+``check(None)``. Data are used only when ``check()`` says so (state VALID, status OK or OKSOMELOST) and the
+values pass :mod:`hil.wire.plausibility`; everything else is counted and dropped, never fatal.
+
+Safe states:
+
+* plant: a channel whose last *used* command is more than ``command_timeout_s`` (30 ms, three ECU periods)
+  old is de-energised (coil off, inlet valve open, the wheel follows the master) and flagged
+  ``CommandTimeoutN``/``DeenergisedN``; it takes commands again as soon as the state machine passes one.
+* ECU: when a control step finds the PlantPressures state machine INVALID, or when ``sensor_timeout_periods``
+  (2) consecutive control periods brought no usable PlantPressures, it commands 0 mA (ValveMode Off) on every
+  channel, enters state safe and raises EcuFaults bit 0 (timeout) or 1 (invalid); a wheel pressure that
+  fails plausibility turns its own channel off and raises bit 2. It resumes, controllers reset, as soon as
+  valid data return through the state machine. The ECU checks once per period, so with two periods the 0 mA
+  command is on the bus at most three periods (30 ms) after the first missing sample.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import can
+
+from ecu.calibration import CalibrationTable, nominal
+from hil.errors import CodecError, ConfigError
+from hil.wire import e2e, plausibility
+from hil.wire.codec import Codec
+from hil.wire.e2e_receiver import E2EConfig, E2EReceiver, SmState, Status
+
+__all__ = ["SOAK_IDS", "TABLE_FREE_CONTROLLERS", "Node", "clamp", "ecu_side_reception", "frame_channels", "make_table"]
+
+MPA = 1.0e6
+MA = 1.0e-3
+TABLE_FREE_CONTROLLERS = frozenset({"smc", "pwm"})  #: controllers that take no calibration table
+
+
+# ECU faults (EcuStatusA.EcuFaults)
+FAULT_SENSOR_TIMEOUT = 1
+FAULT_SENSOR_INVALID = 2
+FAULT_IMPLAUSIBLE = 4
+FAULT_COMMAND_LIMITED = 8
+FAULT_DEMAND_LOST = 16
+STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
+DEMAND_PERIOD = 0.010  #: BrakePressureDemand cycle [s]: how far ahead BrakePressureDemandNext looks
+
+SOAK_IDS = {"plant": 0x7F0, "ecu": 0x7F1}
+"""Test-only frame IDs of the soak sequence frames (not in the DBC; sent only when a node's ``soak`` is on)."""
+
+_GOOD = (Status.OK, Status.OKSOMELOST)
+_STATUS_STAT = {
+    Status.REPEATED: "rx_repeated",
+    Status.OKSOMELOST: "rx_some_lost",
+    Status.WRONGSEQUENCE: "rx_wrong_sequence",
+}
+
+
+def clamp(v: float, lo: float, hi: float) -> float:
+    return lo if v < lo else hi if v > hi else v
+
+
+def frame_channels(n: int, a: str, b: str) -> list[tuple[str, range]]:
+    """The A frame carries channels 1-2, the B frame 3-4 (only when the plant has three or more)."""
+    return [(name, range(first, min(first + 1, n) + 1)) for name, first in ((a, 1), (b, 3)) if first <= n]
+
+
+def make_table() -> CalibrationTable:
+    """The packaged nominal table (valve 1's calibration sweep, stored as data in :mod:`ecu.calibration`)."""
+    return nominal()
+
+
+def ecu_side_reception(codec: Codec, period: float, channels: int, extra: tuple[str, ...] = ()
+                       ) -> dict[str, tuple[float, float]]:
+    """Reception cycles (length, grace) [s] of what a node on the ECU side consumes: the rig's frames.
+
+    PlantPressures is judged per control ``period`` (ten 1 ms frames; a period without one is a cycle missed,
+    no grace); every other message by its DBC cycle time with half a cycle of grace. PlantStatusB only with
+    three or more channels.
+    """
+    names = ["AmbientTemperature", "PlantStatusA", *extra]
+    if channels >= 3:
+        names.append("PlantStatusB")
+    out: dict[str, tuple[float, float]] = {"PlantPressures": (period, 0.0)}
+    for name in names:
+        cycle = codec.cycle_time_s(name)
+        if cycle is None:
+            raise ConfigError(f"the DBC gives {name} no cycle time (GenMsgCycleTime); a consumer needs one")
+        out[name] = (cycle, 0.5 * cycle)
+    return out
+
+
+class _Rx:
+    """One consumed message at a node: its E2E receiver and when its next reception cycle ends."""
+
+    __slots__ = ("name", "frame_id", "receiver", "period", "grace", "next_due", "seen")
+
+    def __init__(self, name: str, frame_id: int, period: float, grace: float, config: E2EConfig | None) -> None:
+        self.name = name
+        self.frame_id = frame_id
+        self.receiver = E2EReceiver(frame_id, config)
+        self.period = period  #: length of a reception cycle [s]
+        self.grace = grace  #: how late a frame may be before its cycle counts as empty [s]
+        self.next_due: float | None = None
+        self.seen = False
+
+
+class Node:
+    """Shared plumbing: alive counters, sending, draining through the E2E receivers, events, soak frames."""
+
+    ROLE = "node"
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        codec: Codec,
+        epoch: float,
+        consumed: dict[str, tuple[float, float]],
+        e2e_config: E2EConfig | None = None,
+        max_events: int = 10_000,
+    ) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.epoch = epoch
+        self._tx_counter: dict[str, int] = {}
+        self._ids = {name: codec.frame_id(name) for name in codec.message_names}
+        self._rx: dict[int, _Rx] = {}
+        for name, (period, grace) in consumed.items():
+            if name in self._ids and codec.has_e2e(name):
+                fid = self._ids[name]
+                self._rx[fid] = _Rx(name, fid, period, grace, e2e_config)
+        self.events: deque[tuple[float, str, str, str]] = deque(maxlen=max_events)
+        """(t [s], what, message or channel, detail) of everything unusual: E2E statuses other than OK,
+        state-machine transitions, implausible values, unknown IDs, error frames, timeouts, resumptions."""
+        self.limits: plausibility.Limits = plausibility.DEFAULT_LIMITS  #: subclasses set their own
+        self.rx_timestamp = 0.0  #: bus timestamp of the frame being consumed [s since the epoch]
+        self.soak = False
+        self._soak_seq = 0
+        self.tx_ok = 0  # frames handed to the bus without error (soak frames excluded)
+        self.t = 0.0
+        self.stats: dict[str, int] = {
+            "tx": 0,
+            "tx_errors": 0,
+            "tx_encode_errors": 0,
+            "rx": 0,
+            "rx_used": 0,
+            "rx_unknown": 0,
+            "rx_ignored": 0,
+            "rx_error_frames": 0,
+            "rx_bus_errors": 0,
+            "rx_decode_errors": 0,
+            "rx_crc_errors": 0,
+            "rx_repeated": 0,
+            "rx_some_lost": 0,
+            "rx_wrong_sequence": 0,
+            "rx_not_valid": 0,
+            "rx_invalid": 0,
+        }
+
+    # -- sending
+
+    def send(self, name: str, signals: dict[str, float], t_s: float) -> bool:
+        """Encode and send one frame of ``name``; False (and counted) when encoding or the bus refused it."""
+        counter = self._tx_counter.get(name, 0)
+        try:
+            data = self.codec.encode(name, signals, counter)
+        except CodecError:
+            self.stats["tx_encode_errors"] += 1
+            return False
+        self._tx_counter[name] = 0 if counter >= e2e.COUNTER_MAX else counter + 1
+        msg = can.Message(timestamp=self.epoch + t_s, arbitration_id=self._ids[name], data=data,
+                          is_extended_id=False, check=False)
+        try:
+            self.bus.send(msg)
+        except can.CanError:
+            self.stats["tx_errors"] += 1
+            return False
+        self.stats["tx"] += 1
+        self.tx_ok += 1
+        return True
+
+    def send_soak(self, t_s: float) -> None:
+        """The test-only sequence frame: uint32 sequence number, uint32 frames sent before it (LE)."""
+        if not self.soak:
+            return
+        data = (self._soak_seq & 0xFFFFFFFF).to_bytes(4, "little") + (self.tx_ok & 0xFFFFFFFF).to_bytes(4, "little")
+        msg = can.Message(timestamp=self.epoch + t_s, arbitration_id=SOAK_IDS[self.ROLE], data=data,
+                          is_extended_id=False, check=False)
+        try:
+            self.bus.send(msg)
+            self._soak_seq += 1
+        except can.CanError:
+            self.stats["tx_errors"] += 1
+
+    # -- receiving
+
+    def event(self, t_s: float, what: str, where: str = "", detail: str = "") -> None:
+        self.events.append((round(t_s, 6), what, where, detail))
+
+    def _consume(self, name: str, values: dict[str, float], t_s: float) -> bool:
+        """Use the values of a frame the state machine passed; False if they are implausible."""
+        raise NotImplementedError
+
+    def _temperature(self, values: dict[str, float], t_s: float) -> float | None:
+        """The AmbientTemperature of a frame [degC] if plausible, else None (and an IMPLAUSIBLE event)."""
+        t_c = values["AmbientTemperature"]
+        if not plausibility.temperature_ok(t_c, self.limits):
+            self.event(t_s, "IMPLAUSIBLE", "AmbientTemperature", f"{t_c} degC")
+            return None
+        return t_c
+
+    def drain(self, t_s: float) -> None:
+        """Read every frame waiting on the bus, classify each, and pass usable ones to :meth:`_consume`."""
+        recv = self.bus.recv
+        stats = self.stats
+        rxs = self._rx
+        while True:
+            try:
+                msg = recv(0.0)
+            except can.CanError:
+                stats["rx_bus_errors"] += 1
+                break
+            if msg is None:
+                break
+            stats["rx"] += 1
+            if msg.is_error_frame:
+                stats["rx_error_frames"] += 1
+                self.event(t_s, "ERROR_FRAME")
+                continue
+            if msg.is_remote_frame or msg.is_extended_id:
+                stats["rx_unknown"] += 1
+                self.event(t_s, "UNKNOWN_ID", f"{msg.arbitration_id:#x}", "remote or extended frame")
+                continue
+            rx = rxs.get(msg.arbitration_id)
+            if rx is None:
+                if self.codec.name_of(msg.arbitration_id) is None:
+                    stats["rx_unknown"] += 1
+                    if msg.arbitration_id not in SOAK_IDS.values():
+                        self.event(t_s, "UNKNOWN_ID", f"{msg.arbitration_id:#x}")
+                else:
+                    stats["rx_ignored"] += 1  # a DBC message this node does not consume
+                continue
+            data = bytes(msg.data)
+            rx.seen = True
+            receiver = rx.receiver
+            before = receiver.state
+            used = receiver.check(data)
+            st = receiver.status
+            if st is not Status.OK:
+                if st is Status.ERROR:
+                    stats["rx_crc_errors" if len(data) == e2e.FRAME_LENGTH else "rx_decode_errors"] += 1
+                else:
+                    stats[_STATUS_STAT[st]] += 1
+                self.event(t_s, st.value, rx.name)
+            if receiver.state is not before:
+                self.event(t_s, f"{before.value}->{receiver.state.value}", rx.name)
+            if not used:
+                if st in _GOOD:
+                    stats["rx_not_valid"] += 1
+                continue
+            try:
+                _, values = self.codec.decode(msg.arbitration_id, data)
+            except CodecError:  # cannot happen for an 8-byte frame of a known ID; counted if it does
+                stats["rx_decode_errors"] += 1
+                continue
+            self.rx_timestamp = msg.timestamp  # when the bus received it (sender's time in lockstep)
+            if self._consume(rx.name, values, t_s):
+                stats["rx_used"] += 1
+            else:
+                stats["rx_invalid"] += 1
+        self._close_cycles(t_s)
+
+    def _close_cycles(self, t_s: float) -> None:
+        """Feed ``check(None)`` for every reception cycle that ended without a frame."""
+        for rx in self._rx.values():
+            if rx.seen:
+                rx.seen = False
+                rx.next_due = t_s + rx.period + rx.grace
+                continue
+            if rx.next_due is None:
+                rx.next_due = t_s + rx.period + rx.grace
+                continue
+            receiver = rx.receiver
+            n = 0
+            while t_s >= rx.next_due - 1e-9 and n < 64:
+                before = receiver.state
+                receiver.check(None)
+                if before is not SmState.NODATA:
+                    self.event(t_s, Status.NONEWDATA.value, rx.name)
+                if receiver.state is not before:
+                    self.event(t_s, f"{before.value}->{receiver.state.value}", rx.name)
+                rx.next_due += rx.period
+                n += 1
+
+    def e2e_summary(self) -> dict[str, Any]:
+        """Per consumed message: state now, counts of every check status and of every transition."""
+        return {rx.name: rx.receiver.summary() for rx in self._rx.values()}
+
+    def receiver(self, name: str) -> E2EReceiver:
+        """The E2E receiver of consumed message ``name``."""
+        for rx in self._rx.values():
+            if rx.name == name:
+                return rx.receiver
+        raise KeyError(name)
+
+    def event_list(self) -> list[list[object]]:
+        return [list(e) for e in self.events]

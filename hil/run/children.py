@@ -1,0 +1,177 @@
+"""The child processes of a real-time run: a node (plant or ECU) and the recorder, and their start-up."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import can
+
+from hil.errors import HilError
+from hil.run.buses import open_bus
+from hil.run.outputs import node_report
+from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
+
+if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
+    from hil.scenarios import Scenario
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What a run adds to plant + ECU + recorder; picklable, handed to every child process."""
+
+    faults: Any = None  #: a hil.run.faults.FaultSchedule, or None
+    dbc: str | None = None  #: DBC path (None: the packaged dbc/brake_hil.dbc)
+    soak: bool = False  #: nodes send sequence frames, the recorder checks them, RSS is sampled
+    max_timing_samples: int | None = None  #: cap the loops' timing samples (bounded memory for soaks)
+    rss_warmup_s: float = 5.0  #: when the "start" RSS is read, after the common start instant
+    params: dict[str, float] | None = None  #: controller gains (--param / --params)
+
+def child_setup() -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked by the runner while spawning us
+    return os.getppid()
+
+def orphaned(parent: int) -> bool:
+    return os.getppid() != parent
+
+def node_main(
+    role: str,
+    bus_kw: dict[str, Any],
+    sc: Scenario,
+    controller: str,
+    table: Any,
+    duration: float,
+    q: Any,
+    go: Any,
+    stop: Any,
+    start_ns: Any,
+    opts: RunOptions | None = None,
+    fault_log: str | None = None,
+    activate: Any = None,
+    restart_tick: Any = None,
+) -> None:
+    """Target of the plant and ECU processes (and of a standby that replaces a killed one: ``activate``)."""
+    parent = child_setup()
+    opts = opts or RunOptions()
+    try:
+        from hil.nodes import EcuNode, PlantNode
+        from hil.run import rt
+        from hil.run.faults import FaultBus, FaultSchedule, InjectionLog, SensorFaults
+        from hil.run.rt import PeriodicLoop
+        from hil.wire.codec import Codec, load_database
+
+        if opts.max_timing_samples is not None:
+            rt.MAX_SAMPLES = opts.max_timing_samples
+        codec = Codec(load_database(opts.dbc))
+        schedule: FaultSchedule = opts.faults if opts.faults is not None else FaultSchedule()
+        period = PLANT_PERIOD if role == "plant" else ECU_PERIOD
+        k0 = 0
+        if activate is not None:
+            q.put(("standby", role, os.getpid(), None))
+            while not activate.wait(0.05):
+                if stop.is_set() or orphaned(parent):
+                    return
+            k0 = int(restart_tick.value)
+        bus_faults = schedule.for_bus(role, codec)
+        inj = InjectionLog(fault_log if (bus_faults or (role == "plant" and schedule.sensor())) else None)
+        with open_bus(bus_kw) as raw_bus:
+            bus: Any = FaultBus(raw_bus, bus_faults, codec, inj, role) if bus_faults else raw_bus
+            node: Any
+            if role == "plant":
+                node = PlantNode(bus, codec, sc, start_tick=k0)
+                if schedule.sensor():
+                    node.sensor_hook = SensorFaults(schedule.sensor(), inj, schedule.seed)
+            else:
+                node = EcuNode(bus, codec, sc.channels, controller, table=table, params=opts.params)
+            node.soak = opts.soak
+            if activate is None:
+                q.put(("ready", role, os.getpid(), None))
+                while not go.wait(0.2):
+                    if stop.is_set() or orphaned(parent):
+                        return
+            else:
+                q.put(("restarted", role, os.getpid(), k0))
+            start = int(start_ns.value)
+            node.epoch = time.time() - (time.perf_counter_ns() - start) * 1e-9
+            inj.epoch = node.epoch
+            ticks = int(round(duration / period)) - k0
+            loop = PeriodicLoop(period, name=role)
+            fbus = bus if isinstance(bus, FaultBus) else None
+            offset = k0 * period
+
+            def work(k: int, t: float) -> None:
+                tt = t + offset
+                if fbus is not None:
+                    fbus.advance(tt)
+                node.step(tt)
+
+            try:
+                stats = loop.run(
+                    work,
+                    start_ns=start + int(round(offset * 1e9)),
+                    ticks=max(0, ticks),
+                    should_stop=lambda: stop.is_set() or orphaned(parent),
+                )
+            finally:
+                inj.close()
+                if fbus is not None:
+                    fbus.shutdown()  # and the wrapped bus with it
+            node_stats: dict[str, Any] = dict(node.stats)
+            if role == "ecu":
+                node_stats.update(state=node.state, faults=node.faults)
+            stats["node"] = node_stats
+            stats["report"] = node_report(node)
+            if fbus is not None:
+                stats["injected"] = dict(fbus.stats)
+            q.put(("done", role, os.getpid(), stats))
+    except HilError as err:
+        q.put(("error", role, os.getpid(), str(err)))
+    except Exception as err:  # report, do not hang the runner
+        q.put(("error", role, os.getpid(), f"{type(err).__name__}: {err}"))
+
+FLUSH_EVERY_S = 0.2  #: the recorder pushes its log to the file at least this often
+
+def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
+                   opts: RunOptions | None = None) -> None:
+    """Target of the recorder process: every frame to a candump -L log until told to stop."""
+    parent = child_setup()
+    opts = opts or RunOptions()
+    try:
+        from hil.nodes import RecorderNode
+
+        checker = None
+        if opts.soak:
+            from hil.run.sequence import SequenceChecker
+            from hil.wire.codec import Codec, load_database
+
+            checker = SequenceChecker(Codec(load_database(opts.dbc)))
+        with open_bus(bus_kw) as bus:
+            writer = can.CanutilsLogWriter(log_path, channel="vcan0")
+            rec = RecorderNode(bus, writer, (checker,) if checker is not None else ())
+            try:
+                q.put(("ready", "recorder", os.getpid(), None))
+                flushed = time.monotonic()
+                while not stop.is_set() and not orphaned(parent):
+                    rec.drain(0.05)
+                    if time.monotonic() - flushed >= FLUSH_EVERY_S:
+                        rec.flush()  # a recorder killed outright loses at most this interval
+                        flushed = time.monotonic()
+                idle_since = end_by = time.monotonic()
+                end_by += 2.0  # bounded: a client that floods the bus must not keep the recorder draining
+                while time.monotonic() - idle_since < 0.3 and time.monotonic() < end_by:  # still in flight
+                    if rec.drain(0.05):
+                        idle_since = time.monotonic()
+            finally:
+                writer.stop()  # flushes and closes the log
+        result: dict[str, Any] = {"frames": rec.frames}
+        if checker is not None:
+            result["sequence"] = checker.result()
+        q.put(("done", "recorder", os.getpid(), result))
+    except HilError as err:
+        q.put(("error", "recorder", os.getpid(), str(err)))
+    except Exception as err:
+        q.put(("error", "recorder", os.getpid(), f"{type(err).__name__}: {err}"))

@@ -1,0 +1,149 @@
+"""`hil run --lockstep`: plant, ECU and recorder nodes in this process on an in-process bus, simulated time."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import can
+
+if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
+    from hil.scenarios import Scenario
+from hil.run.outputs import merge_reports, node_report
+from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
+
+
+def run_lockstep(
+    sc: Scenario,
+    controller: str,
+    out_dir: Path,
+    table: Any = None,
+    duration: float | None = None,
+    *,
+    faults: Any = None,
+    dbc: str | os.PathLike[str] | None = None,
+    params: dict[str, float] | None = None,
+) -> dict[str, Any]:
+    """Plant and ECU nodes in this process on a private in-process bus, simulated time; writes the log.
+
+    ``faults`` (a :class:`hil.run.faults.FaultSchedule`) is applied as in a real-time run: each node's frames
+    through its :class:`~hil.run.faults.FaultBus`, sensor faults through the plant's hook, restarts by building
+    a fresh node at the scheduled tick. Injections go to DIR/faults.jsonl.
+    """
+    from hil.bus.sim import SimHub
+    from hil.nodes import EcuNode, PlantNode, RecorderNode
+    from hil.run.faults import FaultBus, FaultSchedule, InjectionLog, SensorFaults
+    from hil.wire.codec import Codec, load_database
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    codec = Codec(load_database(dbc))
+    schedule: FaultSchedule = faults if faults is not None else FaultSchedule()
+    schedule.validate(codec, channels=sc.channels)
+    hub = SimHub()
+    duration = sc.duration if duration is None else duration
+    ticks = int(round(duration / PLANT_PERIOD))
+    every = int(round(ECU_PERIOD / PLANT_PERIOD))
+    wall = time.perf_counter()
+    log = out_dir / "candump.log"
+    fpath = out_dir / "faults.jsonl"
+    fpath.unlink(missing_ok=True)
+    inj = InjectionLog(fpath if schedule.faults else None, epoch=0.0)
+    bus_faults = {role: schedule.for_bus(role, codec) for role in ("plant", "ecu")}
+    sensor_faults = schedule.sensor()
+    fbuses: dict[str, Any] = {}
+
+    def bus_for(role: str) -> can.BusABC:
+        b: can.BusABC = hub.bus()
+        if bus_faults[role]:
+            b = FaultBus(b, bus_faults[role], codec, inj, role)
+        fbuses[role] = b if isinstance(b, FaultBus) else None
+        return b
+
+    def new_plant(start_tick: int = 0) -> Any:
+        node = PlantNode(bus_for("plant"), codec, sc, start_tick=start_tick)
+        if sensor_faults:
+            node.sensor_hook = SensorFaults(sensor_faults, inj, schedule.seed)
+        return node
+
+    def new_ecu() -> Any:
+        return EcuNode(bus_for("ecu"), codec, sc.channels, controller, table=table, params=params)
+
+    # process faults: tick -> actions
+    actions: dict[int, list[tuple[str, str, int]]] = {}
+    for event, f in schedule.restarts():
+        role = "ecu" if f.kind == "ecu_restart" else "plant"
+        k_kill = int(round(f.at / PLANT_PERIOD))
+        k_back = k_kill + max(1, int(round(f.down / PLANT_PERIOD)))
+        actions.setdefault(k_kill, []).append(("kill", role, event))
+        actions.setdefault(k_back, []).append(("start", role, event))
+    reports: dict[str, list[dict[str, Any]]] = {"plant": [], "ecu": []}
+    ticks_run = {"plant": 0, "ecu": 0}
+    with hub.bus() as rbus:
+        plant: Any = new_plant()
+        ecu: Any = new_ecu()
+        writer = can.CanutilsLogWriter(str(log), channel="vcan0")
+        recorder = RecorderNode(rbus, writer)
+        try:
+            for k in range(ticks):
+                t = k * PLANT_PERIOD
+                for what, role, event in actions.get(k, ()):
+                    kind = f"{role}_restart"
+                    if what == "kill":
+                        node = plant if role == "plant" else ecu
+                        if node is None:
+                            continue
+                        reports[role].append(node_report(node))
+                        ticks_run[role] += node.ticks if role == "plant" else node.steps
+                        node.bus.shutdown()
+                        inj.add(t, role, kind, event, action="killed")
+                        if role == "plant":
+                            plant = None
+                        else:
+                            ecu = None
+                    elif role == "plant" and plant is None:
+                        plant = new_plant(start_tick=k)
+                        inj.add(t, role, kind, event, action="restarted")
+                    elif role == "ecu" and ecu is None:
+                        ecu = new_ecu()
+                        inj.add(t, role, kind, event, action="restarted")
+                if ecu is not None and k % every == 0:  # the ECU sees the previous tick, its command acts now
+                    fb = fbuses["ecu"]
+                    if fb is not None:
+                        fb.advance(t)
+                    ecu.step(t)
+                if plant is not None:
+                    fb = fbuses["plant"]
+                    if fb is not None:
+                        fb.advance(t)
+                    plant.step(t)
+                recorder.drain()
+        finally:
+            writer.stop()
+            inj.close()
+    for role, node in (("plant", plant), ("ecu", ecu)):
+        if node is not None:
+            reports[role].append(node_report(node))
+            ticks_run[role] += node.ticks if role == "plant" else node.steps
+            node.bus.shutdown()
+    wall = time.perf_counter() - wall
+    nodes = {role: merge_reports(role, reps) for role, reps in reports.items()}
+    last_p = nodes["plant"].get("stats", {})
+    last_e = nodes["ecu"].get("stats", {})
+    ecu_safety = nodes["ecu"].get("safety", {})
+    return {
+        "timing": {
+            "mode": "lockstep",
+            "wall_s": round(wall, 3),
+            "speedup": round(duration / wall, 1) if wall > 0 else None,
+            "plant": {"ticks": ticks_run["plant"], **last_p},
+            "ecu": {"steps": ticks_run["ecu"], "state": ecu_safety.get("state"),
+                    "faults": ecu_safety.get("faults"), **last_e},
+        },
+        "pids": {"plant": os.getpid(), "ecu": os.getpid(), "recorder": os.getpid()},
+        "bus": {"kind": "lockstep in-process bus (hil.bus.sim)"},
+        "recorder": {"frames": recorder.frames},
+        "nodes": nodes,
+        "injections": inj.records,
+    }

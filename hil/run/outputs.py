@@ -1,0 +1,103 @@
+"""A run's output files: node reports, events.jsonl, the fault log, summary.json written atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
+    pass
+from hil.run.settings import ALL_CONTROLLERS
+
+
+def node_report(node: Any) -> dict[str, Any]:
+    """What a node knows at the end of its life: stats, E2E counts and transitions, safe-state figures."""
+    return {"stats": dict(node.stats), "e2e": node.e2e_summary(), "safety": node.safety(),
+            "events": node.event_list()}
+
+def merge_reports(role: str, reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """One role's report over all its instances (a restarted node is a new instance)."""
+    if not reports:
+        return {"instances": 0}
+    last = reports[-1]
+    events: list[Any] = []
+    for r in reports:
+        events.extend(r.get("events", []))
+    return {**{k: v for k, v in last.items() if k != "events"}, "instances": len(reports),
+            "previous": [{k: v for k, v in r.items() if k != "events"} for r in reports[:-1]],
+            "events": events}
+
+def write_events(out_dir: Path, nodes: dict[str, dict[str, Any]]) -> int:
+    """DIR/events.jsonl: every node event (E2E status other than OK, transitions, timeouts ...), time order."""
+    rows = []
+    for role, rep in nodes.items():
+        for t, what, where, detail in rep.get("events", []):
+            rows.append({"t": t, "node": role, "what": what, "where": where, "detail": detail})
+    rows.sort(key=lambda r: r["t"])
+    with open(out_dir / "events.jsonl", "w", encoding="utf-8") as fh:
+        for r in rows:
+            fh.write(json.dumps(r) + "\n")
+    return len(rows)
+
+def merge_fault_logs(out_dir: Path) -> None:
+    """faults.<who>.jsonl of every process -> one DIR/faults.jsonl in time order (the parts are removed)."""
+    parts = sorted(out_dir.glob("faults.*.jsonl"))
+    if not parts:
+        return
+    rows = []
+    for part in parts:
+        for line in part.read_text(encoding="utf-8").splitlines():
+            if line.strip():
+                try:
+                    rows.append(json.loads(line))
+                except json.JSONDecodeError:
+                    continue  # a process killed mid-line: the line is incomplete
+        part.unlink()
+    rows.sort(key=lambda r: (r.get("t", 0.0), r.get("event", 0)))
+    with open(out_dir / "faults.jsonl", "w", encoding="utf-8") as fh:
+        for r in rows:
+            fh.write(json.dumps(r) + "\n")
+
+def read_fault_log(out_dir: Path) -> list[dict[str, Any]]:
+    path = out_dir / "faults.jsonl"
+    if not path.exists():
+        return []
+    from hil.run.faults import load_injections
+
+    return load_injections(path)
+
+#: what a run writes into its output folder; a new run removes these first, so a folder never mixes two runs
+RUN_OUTPUTS = ("summary.json", "candump.log", "report.png", "events.jsonl", "faults.jsonl")
+
+def clear_outputs(out: Path, controllers: list[str]) -> list[str]:
+    """Remove what an earlier run left in ``out`` (its files and its per-controller folders); returns them."""
+    removed = []
+    for d in [out, *[out / c for c in sorted({*ALL_CONTROLLERS, *controllers})]]:
+        if not d.is_dir():
+            continue
+        for name in RUN_OUTPUTS:
+            f = d / name
+            if f.exists() or f.is_symlink():
+                f.unlink()
+                removed.append(str(f))
+        for f in d.glob("faults.*.jsonl"):
+            f.unlink()
+            removed.append(str(f))
+        if d != out and not any(d.iterdir()):
+            d.rmdir()  # only when empty: a user's own files are never deleted
+    return removed
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    """summary.json, atomically (temp file + rename): a reader sees the old file or the whole new one."""
+    from hil.errors import ConfigError as _CE
+
+    tmp = out / ".summary.json.tmp"
+    try:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, out / "summary.json")
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise _CE(f"{out / 'summary.json'}: cannot write the summary ({err.strerror or err}); "
+                  "free space or choose another --out") from err

@@ -1,0 +1,124 @@
+"""The verdict of a run: ``ok``, ``degraded``, ``failed`` or ``interrupted``, and the problems behind it.
+
+A run never says more than it saw. Everything here judges what the run left behind (the log read back, the
+processes' reports, the broker's counters) against stated limits; none of it is the nodes' opinion of
+themselves. The exit status of ``hil run`` follows the status (:data:`EXIT_CODES`).
+
+Failed: a part died or reported no result, the recorder's log is missing or unreadable, or the log holds
+less than :data:`MIN_FRACTION_FAILED` of the sensor frames the run should have produced. Degraded: the log is
+short of frames (below :data:`MIN_FRACTION`), a message's rate is off by more than :data:`RATE_TOL`, the
+sensor frame stream has a gap longer than :data:`MAX_GAP_S`, the plant missed more than
+:data:`MAX_OVERRUN_FRACTION` of its deadlines, frames came from a sender that is not part of the run (IDs
+outside the DBC, extra bus clients, a flooding client), the broker dropped frames, a receiver saw frames
+lost, repeated, out of sequence or corrupted, or the ECU went to its safe state. With a fault schedule the
+last group is what the faults are for, so those checks are left out (and the summary says so).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["EXIT_CODES", "STATUSES", "judge", "worst"]
+
+STATUSES = ("ok", "degraded", "failed", "interrupted")
+EXIT_CODES = {"ok": 0, "degraded": 1, "failed": 3, "interrupted": 130}
+"""Exit status of ``hil run`` per verdict (2 stays for bad options and input: ``error: ...``)."""
+
+MIN_FRACTION = 0.98  #: PlantPressures frames in the log / expected, below which the run is degraded
+MIN_FRACTION_FAILED = 0.90  #: ... below which it failed
+RATE_TOL = 0.02  #: relative error of a message's rate from its DBC cycle time
+MAX_GAP_S = 0.010  #: longest allowed gap in the 1 ms PlantPressures stream: one ECU period, so that no control
+#: period can have been without fresh sensor data (the VM alone stalls a loop for up to 2-9 ms now and then)
+MAX_OVERRUN_FRACTION = 0.005  #: plant deadlines missed / ticks
+RATES = {"PlantPressures": 1000.0, "ValveCommandA": 100.0, "BrakePressureDemand": 100.0}
+BAD_E2E = ("OKSOMELOST", "REPEATED", "WRONGSEQUENCE", "ERROR")
+
+
+def worst(statuses: list[str]) -> str:
+    """The worst of several statuses (interrupted > failed > degraded > ok)."""
+    return max(statuses, key=STATUSES.index) if statuses else "ok"
+
+
+def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, faults: bool,
+          expected_clients: int = 3) -> tuple[str, list[str], list[str]]:
+    """(status, problems, checks left out) of one controller's run.
+
+    ``entry`` is :func:`hil.analysis.report.analyse` of its log plus what the runner added (None when the log could
+    not be read), ``info`` what the runner returned (``problems``, ``timing``, ``bus``).
+    """
+    failed: list[str] = list(info.get("problems", []))
+    degraded: list[str] = []
+    skipped: list[str] = []
+    if entry is None:
+        failed.append("the run's candump.log could not be read back")
+        return "failed", failed, skipped
+    frames = entry.get("frames", {})
+    expected = int(round(duration * 1000.0))
+    got = int(frames.get("PlantPressures", 0))
+    if expected > 0:
+        frac = got / expected
+        msg = f"the log holds {got} of the {expected} PlantPressures frames of a {duration:g} s run ({frac:.1%})"
+        if frac < MIN_FRACTION_FAILED:
+            failed.append(msg)
+        elif frac < MIN_FRACTION:
+            degraded.append(msg)
+    span = float(entry.get("log_span_s", 0.0))
+    if span < duration - 0.05:
+        (failed if span < MIN_FRACTION_FAILED * duration else degraded).append(
+            f"the log spans {span:.3f} s of a {duration:g} s run")
+    tracking = entry.get("tracking")
+    if tracking is None:
+        degraded.append("no demand frames of a running scenario in the log: tracking judged against PressureRef")
+    elif abs(float(tracking.get("span_s", 0.0)) - duration) > 0.011:
+        degraded.append(f"the scenario window in the log is {tracking['span_s']:.3f} s, not {duration:g} s")
+    rates = entry.get("rates_hz", {})
+    timing = info.get("timing", {})
+    realtime = timing.get("mode") == "realtime"
+    if faults:
+        skipped += ["rates", "gaps", "unknown IDs", "E2E statuses", "ECU safe state"]
+    else:
+        for name, hz in RATES.items():
+            r = float(rates.get(name, 0.0))
+            if abs(r - hz) > RATE_TOL * hz:
+                degraded.append(f"{name} at {r:.1f} Hz, outside {hz:g} Hz +- {RATE_TOL:.0%}")
+        gap = entry.get("max_gap_ms", {}).get("PlantPressures")
+        if gap is not None and gap > MAX_GAP_S * 1e3:
+            degraded.append(f"a {gap:.1f} ms gap in PlantPressures (limit {MAX_GAP_S * 1e3:g} ms)")
+        if entry.get("unknown_ids"):
+            degraded.append(f"frames from foreign senders: IDs {', '.join(entry['unknown_ids'])} are not in the DBC")
+        for role, rep in entry.get("nodes", {}).items():
+            for message, block in rep.get("e2e", {}).items():
+                bad = {k: v for k, v in block.get("counts", {}).items() if k in BAD_E2E and v}
+                if bad:
+                    shown = ", ".join(f"{k} {v}" for k, v in bad.items())
+                    degraded.append(f"the {role} received {message} with {shown}")
+        safe = entry.get("nodes", {}).get("ecu", {}).get("safety", {}).get("safe_entries", 0)
+        if safe:
+            degraded.append(f"the ECU entered its safe state {safe} time(s)")
+    for problem in entry.get("log_problems", []) or []:
+        degraded.append(f"log: {problem}")
+    if entry.get("report_problem"):
+        degraded.append(entry["report_problem"])
+    if entry.get("bad_frames"):
+        degraded.append(f"{entry['bad_frames']} frame(s) in the log fail their CRC or cannot be decoded")
+    if realtime:
+        plant = timing.get("plant", {})
+        ticks = max(1, int(plant.get("ticks", 0) or expected))
+        over = int(plant.get("overruns", 0) or 0)
+        if over > MAX_OVERRUN_FRACTION * ticks:
+            degraded.append(f"the plant missed {over} of {ticks} deadlines (limit {MAX_OVERRUN_FRACTION:.1%})")
+        broker = info.get("bus", {}).get("broker", {})
+        if broker.get("frames_dropped"):
+            degraded.append(f"the local bus dropped {broker['frames_dropped']} frame(s)")
+        clients = broker.get("clients_total")
+        if clients is not None and clients > expected_clients:
+            degraded.append(f"{clients} clients joined the local bus; the run has {expected_clients}: "
+                            "someone else was on it")
+        for flood in broker.get("floods", []) or []:
+            degraded.append(f"a client flooded the local bus: {flood.get('client')} at {flood.get('frames_per_s')} "
+                            f"frames/s" if isinstance(flood, dict) else f"a client flooded the local bus: {flood}")
+        if broker.get("clients_dropped_stalled"):
+            degraded.append(f"the local bus dropped {broker['clients_dropped_stalled']} client(s) that stopped "
+                            "reading")
+    status = "failed" if failed else "degraded" if degraded else "ok"
+    return status, failed + degraded, skipped

@@ -1,0 +1,1 @@
+"""CAN-less simulation, pure: the lockstep loop of the paper's experiments and the experiments themselves."""
