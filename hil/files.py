@@ -97,6 +97,7 @@ def out_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
                           "choose another") from err
     return out
 
+
 def out_file(path: str | os.PathLike[str], option: str) -> Path:
     """A file a command will write at its end (``hil bench --json``), checked now: one-line ConfigError."""
     text = os.fspath(path)

@@ -73,7 +73,7 @@ def hil_stack(tmp_path: Path) -> Any:
         summary = run(scenario(scenario_name), [controller], out, lockstep=lockstep, duration=duration,
                       progress=False, faults=faults)
         log = load_log(out / "candump.log")
-        log.summary = summary  # type: ignore[attr-defined]
+        log.summary = summary
         return log
 
     yield start

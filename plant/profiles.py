@@ -33,7 +33,7 @@ class Profile:
         shapes: list[str] = []
         for p in points:
             t, v = float(p[0]), float(p[1])
-            shape = p[2] if len(p) > 2 else "linear"  # type: ignore[misc]
+            shape = p[2] if len(p) > 2 else "linear"
             if shape not in _SHAPES:
                 raise ConfigError(f"profile shape {shape!r} unknown; use one of {', '.join(_SHAPES)}")
             if not (math.isfinite(t) and math.isfinite(v)):

@@ -24,7 +24,8 @@ import pytest
 import hil.run.faults as faults_mod
 from hil.bus.sim import SimHub
 from hil.errors import ConfigError
-from hil.run.faults import Fault, FaultBus, FaultError, FaultSchedule, InjectionLog, SensorFaults
+from hil.run.faultbus import FaultBus, SensorFaults
+from hil.run.faults import Fault, FaultError, FaultSchedule, InjectionLog
 from hil.wire.codec import Codec, load_database
 
 ROOT = Path(__file__).resolve().parents[1]

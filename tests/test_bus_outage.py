@@ -21,7 +21,8 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.bus.local import INTERFACE, MAX_CLIENTS, MAX_RATE_FPS, NOTICE_ID, RECORD, Broker, LocalBus, dead_reason
+from hil.bus.local import INTERFACE, MAX_CLIENTS, MAX_RATE_FPS, RECORD, Broker, LocalBus, dead_reason
+from hil.bus.record import NOTICE_ID
 
 ROOT = Path(__file__).resolve().parents[1]
 

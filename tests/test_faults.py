@@ -10,7 +10,8 @@ import pytest
 
 from hil.analysis.candump import load_log
 from hil.bus.sim import SimHub
-from hil.run.faults import Fault, FaultBus, FaultError, FaultSchedule, InjectionLog, SensorFaults, load_injections
+from hil.run.faultbus import FaultBus, SensorFaults
+from hil.run.faults import Fault, FaultError, FaultSchedule, InjectionLog, load_injections
 from hil.run.lockstep import run_lockstep
 from hil.run.runner import run
 from hil.scenarios import scenario

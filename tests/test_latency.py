@@ -106,7 +106,7 @@ def test_stamping_bus_records_counters_and_the_answered_sample() -> None:
 
 
 def test_machine_watch_reports_others_share_and_realtime_processes() -> None:
-    from hil.analysis.latency import MachineWatch
+    from hil.analysis.machine import MachineWatch
 
     watch = MachineWatch(poll_s=0.05)
     sum(i * i for i in range(200_000))  # our own CPU does not count as others'

@@ -164,3 +164,12 @@ def test_the_checks_can_fail(tmp_path: Path) -> None:
         ROOT = saved
     assert circles(edges) == [["hil.a", "hil.b"]]
     assert private == ["hil/a.py:2: imports hil.b._g"]
+
+
+MAX_LINES = 600  #: a module longer than this does more than one thing: split it
+
+
+def test_no_module_is_over_600_lines() -> None:
+    long = {str(p.relative_to(ROOT)): n for p in project_modules().values()
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES}
+    assert not long, f"modules over {MAX_LINES} lines (split them by what they do): {long}"

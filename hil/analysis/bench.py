@@ -17,7 +17,7 @@ What each key means and how it is measured is in docs/performance.md; in short:
 * ``vector_valve_steps_per_s``: plant.vector stepping N toleranced valves at once, best N over a sweep
   (``vector_best_n``); ``vector_matches_scalar``: a short check against the scalar plant;
 * ``*_others_cpu_share``, ``*_other_realtime_processes``: what else ran on the (shared) machine meanwhile
-  (hil.analysis.latency.MachineWatch): read the figures beside them.
+  (hil.analysis.machine.MachineWatch): read the figures beside them.
 
 Modes: full (the figures of docs/performance.md, about four minutes), ``--quick`` (about a minute),
 ``--smoke`` (seconds; for tests: every key present, the figures meaningless). Reads the wall clock: the
@@ -308,8 +308,9 @@ def machine() -> dict[str, Any]:
 def measure(mode: str = "full", progress: Callable[[str], None] | None = None,
             breakdown: bool = False) -> dict[str, Any]:
     """Every figure of ``hil bench``; flat keys first, details under ``details``."""
-    from hil.analysis.latency import MachineWatch, RtChild
-    from hil.bus.local import measure_latency
+    from hil.analysis.machine import MachineWatch
+    from hil.analysis.rtloop import RtChild
+    from hil.bus.latency import measure_latency
     from hil.nodes.base import make_table
     from hil.wire.busload import bus_load
     from hil.wire.codec import benchmark as codec_benchmark

@@ -44,222 +44,42 @@ import multiprocessing
 import os
 import queue
 import signal
-import subprocess
 import sys
 import tempfile
 import time
 from array import array
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import can
 import numpy as np
 
+from hil.analysis.machine import MachineWatch, percentiles
+from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
+from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, START_DELAY_S
+from hil.wire import e2e
+from hil.wire.codec import Codec, load_database
 
-__all__ = [
-    "RtChild",
-    "StampingBus",
-    "e2e_latency",
-    "join_e2e",
-    "rt_loop",
-    "rt_loop_in_child",
-]
+__all__ = ["StampingBus", "e2e_latency", "join_e2e"]
 
-PRESSURES_ID = 0x100  #: PlantPressures
-COMMAND_ID = 0x200  #: ValveCommandA
-COUNTERS = 15  #: E2E alive counter values, 0..14
-PLANT_PERIOD_S = 0.001
-ECU_PERIOD_S = 0.01
-START_DELAY_S = 0.3
-START_DELAY_NS = 50_000_000  #: from rt_loop's start to its first deadline
+COUNTERS = e2e.COUNTER_MAX + 1  #: E2E alive counter values, 0..14
+
+
+def frame_ids(codec: Codec) -> tuple[int, int]:
+    """The IDs of the two frames a latency is measured between, from the DBC: PlantPressures, ValveCommandA."""
+    return codec.frame_id("PlantPressures"), codec.frame_id("ValveCommandA")
 
 
 def alive_counter(data: bytes | bytearray) -> int:
-    """The E2E alive counter of a frame of this project (bits 52..55: the high nibble of byte 6)."""
-    return data[6] >> 4
-
-
-def _percentiles(values: np.ndarray, scale: float) -> dict[str, float]:
-    if values.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-    return {
-        "p50": float(np.percentile(values, 50)) * scale,
-        "p99": float(np.percentile(values, 99)) * scale,
-        "max": float(values.max()) * scale,
-    }
+    """The E2E alive counter of a frame of this project (the high nibble of its counter byte)."""
+    return data[e2e.COUNTER_BYTE] >> 4
 
 
 # ------------------------------------------------------------------------------------- what else ran
 
 
-def _cpu_busy_s() -> tuple[float, float]:
-    """(busy, total) CPU seconds of the whole machine since boot, from /proc/stat."""
-    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
-    ticks = [int(f) for f in fields[:8]]  # user nice system idle iowait irq softirq steal
-    hz = os.sysconf("SC_CLK_TCK")
-    total = sum(ticks)
-    return (total - ticks[3] - ticks[4]) / hz, total / hz
-
-
-def _own_cpu_s() -> float:
-    import resource
-
-    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
-
-
-def _realtime_processes(exclude: set[int]) -> dict[int, str]:
-    """User processes under SCHED_FIFO or SCHED_RR (kernel threads and ``exclude`` left out): pid -> name."""
-    found: dict[int, str] = {}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) in exclude:
-            continue
-        try:
-            text = (entry / "stat").read_text()
-        except OSError:
-            continue
-        comm = text[text.find("(") + 1 : text.rfind(")")]
-        rest = text[text.rfind(")") + 2 :].split()
-        if len(rest) < 39 or rest[1] in ("0", "2"):  # ppid 2: a kernel thread
-            continue
-        if rest[38] in ("1", "2"):  # SCHED_FIFO, SCHED_RR
-            found[int(entry.name)] = comm
-    return found
-
-
-class MachineWatch:
-    """What else the machine did while a measurement ran: other real-time processes and others' CPU.
-
-    The project's machines are shared; a SCHED_FIFO loop of someone else's run at the same priority holds a
-    CPU for as long as it spins, which no setting of ours can prevent. ``summary()`` reports
-    ``others_cpu_share`` (CPU time used by processes other than this one and its waited-for children,
-    as a share of all CPUs over the interval; Linux only) and ``other_realtime_processes`` (seen in a poll
-    every ``poll_s``).
-    """
-
-    def __init__(self, exclude: Callable[[], set[int]] | None = None, poll_s: float = 1.0) -> None:
-        import threading
-
-        self._exclude = exclude or (lambda: set())
-        self._poll_s = poll_s
-        self._seen: dict[int, str] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="machine-watch", daemon=True)
-        self._t0 = time.monotonic()
-        self._busy0 = _cpu_busy_s()[0]
-        self._own0 = _own_cpu_s()
-        self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            try:
-                self._seen.update(_realtime_processes(self._exclude() | {os.getpid()}))
-            except OSError:
-                pass
-            if self._stop.wait(self._poll_s):
-                return
-
-    def summary(self) -> dict[str, Any]:
-        """Stop watching (call after the measured children were waited for) and report."""
-        self._stop.set()
-        self._thread.join(5.0)
-        elapsed = time.monotonic() - self._t0
-        others = _cpu_busy_s()[0] - self._busy0 - (_own_cpu_s() - self._own0)
-        cpus = os.cpu_count() or 1
-        return {
-            "others_cpu_share": round(max(0.0, others) / (elapsed * cpus), 3) if elapsed > 0 else float("nan"),
-            "other_realtime_processes": [f"{pid}:{name}" for pid, name in sorted(self._seen.items())],
-        }
-
-
 # ------------------------------------------------------------------------------------------- rt loop
-
-
-def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
-    """Run the 1 kHz loop in this process for ``seconds`` with the work item above; figures in us."""
-    from hil.run.rt import PeriodicLoop
-    from hil.sim.experiments import ramp_to
-    from hil.wire.codec import Codec, load_database
-    from plant import VALVE1, Plant, PlantConfig, ValveCommand
-
-    plant = Plant(PlantConfig(valves=(VALVE1,)), ramp_to(3.0e6))
-    plant.apply([ValveCommand.current_mode(0.15)])
-    codec = Codec(load_database())
-    encode = codec.encode
-    message = can.Message
-
-    def work(k: int, _t: float) -> None:
-        o = plant.step()
-        data = encode(
-            "PlantPressures",
-            {"MasterPressure": min(o.pm_meas * 1e-6, 10.2375), "WheelPressure1": min(o.pw_meas[0] * 1e-6, 10.23)},
-            k % COUNTERS,
-        )
-        message(timestamp=k * 1e-3, arbitration_id=PRESSURES_ID, data=data, is_extended_id=False, check=False)
-
-    ticks = int(round(seconds / PLANT_PERIOD_S))
-    loop = PeriodicLoop(PLANT_PERIOD_S, fifo=fifo, name="rt-bench")
-    # the first deadline a little ahead, as hil run's nodes get theirs: the loop's own set-up (scheduler
-    # switch, a full garbage collection) is not part of the figures
-    stats = loop.run(work, ticks=ticks, start_ns=time.perf_counter_ns() + START_DELAY_NS)
-    lateness = np.frombuffer(loop.lateness, dtype=np.int64).astype(float)
-    exec_ns = np.frombuffer(loop.exec_ns, dtype=np.int64).astype(float)
-    deadlines = loop.ticks_run + loop.overruns
-    late = _percentiles(lateness, 1e-3)
-    return {
-        "duration_s": seconds,
-        "deadlines": deadlines,
-        "ticks_run": loop.ticks_run,
-        "missed": loop.overruns,
-        "miss_ratio": loop.overruns / deadlines if deadlines else float("nan"),
-        "p50_lateness_us": late["p50"],
-        "p99_lateness_us": late["p99"],
-        "max_lateness_us": late["max"],
-        "late_over_100us": int(np.count_nonzero(lateness > 100e3)),
-        "work_us": _percentiles(exec_ns, 1e-3),
-        "sched_fifo": bool(stats["fifo"]),
-        "fifo_note": stats["fifo_note"],
-        "spin_margin_us": stats["spin_margin_us"],
-    }
-
-
-class RtChild:
-    """:func:`rt_loop` running in a fresh Python process (``HIL_NO_FIFO=1`` in its environment if ``no_fifo``);
-    :meth:`result` waits for it and returns its figures."""
-
-    def __init__(self, seconds: float, no_fifo: bool = False) -> None:
-        env = dict(os.environ)
-        if no_fifo:
-            env["HIL_NO_FIFO"] = "1"
-        else:
-            env.pop("HIL_NO_FIFO", None)
-        self.seconds = seconds
-        cmd = [sys.executable, "-m", "hil.analysis.latency", "rt", "--seconds", repr(seconds)]
-        self.proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.watch = MachineWatch(lambda: {self.proc.pid})
-
-    def result(self) -> dict[str, Any]:
-        limit = self.seconds + 60.0
-        try:
-            out, err = self.proc.communicate(timeout=limit)
-        except subprocess.TimeoutExpired as exc:
-            self.proc.kill()
-            self.proc.communicate()
-            self.watch.summary()
-            raise BusError(f"the real-time loop child did not finish within {limit:.0f} s") from exc
-        if self.proc.returncode != 0:
-            tail = " ".join(err.split()[-40:])
-            raise BusError(f"the real-time loop child failed (status {self.proc.returncode}): {tail}")
-        result: dict[str, Any] = json.loads(out)
-        result["machine"] = self.watch.summary()
-        return result
-
-
-def rt_loop_in_child(seconds: float, no_fifo: bool = False) -> dict[str, Any]:
-    """:func:`rt_loop` in a fresh Python process; see :class:`RtChild`."""
-    return RtChild(seconds, no_fifo).result()
 
 
 # ------------------------------------------------------------------------------------------ e2e harness
@@ -405,16 +225,17 @@ def _node_child(
         from hil.wire.codec import Codec, load_database
 
         codec = Codec(load_database())
+        pressures_id, command_id = frame_ids(codec)
         with open_bus({"interface": INTERFACE, "channel": channel}) as raw:
             node: Any
             if role == "plant":
-                bus = StampingBus(raw, {PRESSURES_ID}, {COMMAND_ID})
-                node = PlantNode(bus, codec, sc)  # type: ignore[arg-type]
-                period, offset, margin = PLANT_PERIOD_S, 0, None
+                bus = StampingBus(raw, {pressures_id}, {command_id})
+                node = PlantNode(bus, codec, sc)
+                period, offset, margin = PLANT_PERIOD, 0, None
             else:
-                bus = StampingBus(raw, {COMMAND_ID}, {PRESSURES_ID}, answer_of=PRESSURES_ID)
-                node = EcuNode(bus, codec, sc.channels, controller, table=table)  # type: ignore[arg-type]
-                period, offset, margin = ECU_PERIOD_S, ecu_offset_ns, ecu_margin_s
+                bus = StampingBus(raw, {command_id}, {pressures_id}, answer_of=pressures_id)
+                node = EcuNode(bus, codec, sc.channels, controller, table=table)
+                period, offset, margin = ECU_PERIOD, ecu_offset_ns, ecu_margin_s
             q.put(("ready", role, os.getpid(), None))
             while not go.wait(0.2):
                 if stop.is_set() or os.getppid() != parent:
@@ -483,7 +304,7 @@ def e2e_latency(
     parts in ms under ``samples``); the candump log goes to ``log_dir`` (a temporary folder by default,
     removed afterwards).
     """
-    from hil.bus.local import serve_in_process
+    from hil.bus.broker import serve_in_process
     from hil.nodes.base import TABLE_FREE_CONTROLLERS, make_table
     from hil.scenarios import scenario
 
@@ -583,13 +404,14 @@ def e2e_latency(
     def arrays(pair: tuple[list[int], list[int]]) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(pair[0], dtype=np.int64), np.asarray(pair[1], dtype=np.int64)
 
-    ecu_tx = arrays(es["sent"][COMMAND_ID])
+    pressures_id, command_id = frame_ids(Codec(load_database()))
+    ecu_tx = arrays(es["sent"][command_id])
     steps = np.asarray(es["steps"], dtype=np.int64)
     parts = join_e2e(
-        arrays(ps["sent"][PRESSURES_ID]),
+        arrays(ps["sent"][pressures_id]),
         ecu_tx,
-        arrays(es["answers"][COMMAND_ID]),
-        arrays(ps["received"][COMMAND_ID]),
+        arrays(es["answers"][command_id]),
+        arrays(ps["received"][command_id]),
         steps if steps.size == ecu_tx[0].size else None,  # one ValveCommandA per ECU step
     )
     # the first commands go out before the plant's frames arrive (state init): skip the first 0.1 s
@@ -612,7 +434,7 @@ def e2e_latency(
     }
     for name in ("total", "uplink", "ecu", "downlink", "age_at_step", "step_to_command"):
         if name in parts:
-            res[name + "_ms"] = _percentiles(parts[name][warm:].astype(float), 1e-6)
+            res[name + "_ms"] = percentiles(parts[name][warm:].astype(float), 1e-6)
     if keep_samples:
         res["samples"] = {k: (v[warm:] * 1e-6).tolist() for k, v in parts.items() if v.ndim == 1}
     return res

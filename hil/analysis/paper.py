@@ -302,6 +302,7 @@ def ablation(ctx: Context, plt: Any, out: Path, seeds: int = 4) -> dict[str, Any
 #: run only when named: not part of the paper
 EXTRA_EXPERIMENTS: dict[str, Callable[[Context, Any, Path], dict[str, Any]]] = {"ablation": ablation}
 
+
 EXPERIMENTS: dict[str, Callable[[Context, Any, Path], dict[str, Any]]] = {
     "fig7": fig7, "fig8": fig8, "fig9": fig9, "fig10": fig10, "fig11": fig11, "fig12": fig12,
     "fig14": fig14, "fig15": fig15, "fig16": fig16, "table2": table2,

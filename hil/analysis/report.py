@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.analysis import candump
+from hil.errors import LogError
 from hil.wire.codec import Codec
 
 __all__ = ["analyse", "demand_tracking", "plot_report", "scenario_window"]
@@ -75,7 +76,7 @@ def analyse(log: candump.Log | str | os.PathLike[str], channels: int, codec: Cod
     elif by_ref is not None:
         by_ch = by_ref
     else:
-        raise candump.LogError("the log holds neither BrakePressureDemand nor EcuStatusA frames: nothing to "
+        raise LogError("the log holds neither BrakePressureDemand nor EcuStatusA frames: nothing to "
                                "judge tracking against; record the whole bus")
     times = {name: log.messages(name) for name in counts}
     return {

@@ -41,25 +41,31 @@ after ``reconnect_timeout`` seconds gives up with a one-line reason in ``bus.dea
 from __future__ import annotations
 
 import errno
-import ipaddress
 import math
-import multiprocessing
 import os
 import select
-import selectors
 import socket
-import struct
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import can
 import can.interfaces
 import can.util
 
-from hil.errors import BusError, ConfigError
+from hil.bus.broker import MAX_CLIENTS, MAX_RATE_FPS, STALL_TIMEOUT_S, Broker
+from hil.bus.record import (
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_REMOTE,
+    INTERFACE,
+    NOTICE_FLAG,
+    NOTICE_ID,
+    RECORD,
+    pack,
+    parse_channel,
+)
+from hil.errors import ConfigError
 
 __all__ = [
     "INTERFACE",
@@ -71,19 +77,9 @@ __all__ = [
     "Broker",
     "LocalBus",
     "dead_reason",
-    "measure_latency",
     "parse_channel",
     "register",
 ]
-
-INTERFACE = "hil-local"
-"""The python-can interface name of :class:`LocalBus`."""
-
-RECORD = struct.Struct("<dIBBH8s")
-"""One frame on the wire; see the module docstring."""
-
-_FLAG_EXTENDED, _FLAG_REMOTE, _FLAG_ERROR = 1, 2, 4
-_FLAGS_KNOWN = _FLAG_EXTENDED | _FLAG_REMOTE | _FLAG_ERROR
 
 
 def register() -> None:
@@ -99,559 +95,11 @@ def register() -> None:
     can.interfaces.BACKENDS[INTERFACE] = ("hil.bus.local", "LocalBus")
     valid = frozenset(can.interfaces.VALID_INTERFACES | {INTERFACE})
     can.interfaces.VALID_INTERFACES = valid
-    can.util.VALID_INTERFACES = valid  # type: ignore[attr-defined]
-    can.VALID_INTERFACES = valid  # type: ignore[misc]
-
-
-
-def _check_host(host: str, allow_remote: bool) -> str:
-    """Resolve ``host`` to an IP literal; refuse anything but loopback unless ``allow_remote``."""
-    if host in ("", "localhost"):
-        host = "127.0.0.1"
-    try:
-        addr = ipaddress.ip_address(host)
-    except ValueError:
-        raise ConfigError(
-            f"local bus host {host!r} is not an IP address; use 127.0.0.1 (or pass allow_remote=True "
-            "with an explicit address to leave the machine, at your own risk)"
-        ) from None
-    if not addr.is_loopback and not allow_remote:
-        raise ConfigError(
-            f"the local bus only uses loopback addresses, not {host}: it has no authentication; "
-            "use 127.0.0.1, or pass allow_remote=True explicitly if you really mean to expose it"
-        )
-    return str(addr)
-
-
-def parse_channel(channel: object, allow_remote: bool = False) -> tuple[str, int]:
-    """``"127.0.0.1:PORT"`` (or ``"PORT"``) -> (host, port), checked."""
-    text = str(channel).strip()
-    host, sep, port_text = text.rpartition(":")
-    if not sep:
-        host, port_text = "127.0.0.1", text
-    host = host.strip("[]")
-    try:
-        port = int(port_text)
-    except ValueError:
-        raise ConfigError(
-            f"local bus channel {text!r} must be HOST:PORT, e.g. 127.0.0.1:29536 "
-            "(the string `hil bus` prints)"
-        ) from None
-    if not 0 < port < 65536:
-        raise ConfigError(f"local bus port {port} is outside 1..65535; give the port `hil bus` printed")
-    return _check_host(host, allow_remote), port
-
-
-def _pack(msg: can.Message, timestamp: float) -> bytes:
-    if msg.is_fd or msg.dlc > 8 or len(msg.data) > 8:
-        raise can.CanOperationError("the local bus carries classic CAN frames only (dlc <= 8, no CAN FD)")
-    flags = (
-        (_FLAG_EXTENDED if msg.is_extended_id else 0)
-        | (_FLAG_REMOTE if msg.is_remote_frame else 0)
-        | (_FLAG_ERROR if msg.is_error_frame else 0)
-    )
-    limit = 0x1FFFFFFF if msg.is_extended_id else 0x7FF
-    if not 0 <= msg.arbitration_id <= limit:
-        raise can.CanOperationError(f"arbitration ID {msg.arbitration_id:#x} does not fit its ID format")
-    return RECORD.pack(timestamp, msg.arbitration_id, flags, msg.dlc, 0, bytes(msg.data))
-
-
-def _record_ok(record: bytes | memoryview) -> bool:
-    _, arb, flags, dlc, reserved, _ = RECORD.unpack(record)
-    if flags & ~_FLAGS_KNOWN or dlc > 8 or reserved:
-        return False
-    return arb <= (0x1FFFFFFF if flags & _FLAG_EXTENDED else 0x7FF)
+    can.util.VALID_INTERFACES = valid
+    can.VALID_INTERFACES = valid
 
 
 # --------------------------------------------------------------------------------------------- broker
-
-MAX_CLIENTS = 16
-"""Clients one broker serves at once; the next one is refused with a notice that says so."""
-
-LISTEN_BACKLOG = 1024
-"""Connections the kernel queues before the broker accepts them (capped by net.core.somaxconn): a burst of
-connects never waits for a SYN retry (1 s), even while the broker is not scheduled for a few milliseconds."""
-
-STALL_TIMEOUT_S = 3.0
-"""A client whose queue is full and that has read nothing for this long is disconnected (it holds a slot)."""
-
-MAX_RATE_FPS = 10_000
-"""Frames per second one client may send: more than a 1 Mbit/s CAN bus carries with 8-byte frames (about 8 800).
-A client over it is read no faster (TCP pushes back on it) and is listed in ``Broker.stats["floods"]``."""
-
-RATE_WINDOW_S = 0.1
-"""The rate limit is enforced per window of this length (``MAX_RATE_FPS * RATE_WINDOW_S`` frames each)."""
-
-CLIENT_SNDBUF = 1 << 16
-"""Kernel send buffer per client (a stalled reader is noticed after about 160 kB, not the default 4 MB)."""
-
-NOTICE_ID = 0xFFFFFFFF
-NOTICE_FLAG = 0x80
-"""A record from the broker with this ID and flag is a notice, not a frame: ``reserved`` bytes of UTF-8 text
-follow it. The broker sends one only to a client it refuses, just before it closes that connection."""
-
-HOUSEKEEPING_S = 0.01  # timers (stalls, incomplete records, accounting) are looked at this often
-_REFUSING_MAX = 64  # refused connections kept open for a moment so their notice arrives intact
-_REFUSING_S = 1.0
-_CLIENT_HISTORY = 64  # departed clients kept in stats["clients"]
-_FLOODS_MAX = 100
-
-
-def _notice(text: str) -> bytes:
-    raw = text.encode("utf-8")[:0xFFFF]
-    return RECORD.pack(0.0, NOTICE_ID, NOTICE_FLAG, 0, len(raw), bytes(8)) + raw
-
-
-@dataclass(eq=False)  # hashable by identity (kept in a set while paused)
-class _Client:
-    sock: socket.socket
-    peer: str
-    info: dict[str, Any]  # this client's entry in Broker.stats["clients"]
-    inbuf: bytearray = field(default_factory=bytearray)
-    outbuf: bytearray = field(default_factory=bytearray)
-    events: int = selectors.EVENT_READ  # what the selector watches (0: unregistered)
-    partial_since: float | None = None  # monotonic time since when an incomplete record has waited
-    stalled_since: float | None = None  # queued frames and no byte taken by the kernel since then
-    win_t0: float = 0.0  # rate-limit window start, frames read in it
-    win_n: int = 0
-    paused_until: float | None = None  # not read until then (over its rate)
-    rate_t0: float = 0.0  # 1-second accounting window for the floods list
-    rate_n: int = 0
-    throttled: bool = False  # paused at least once in the current accounting window
-    flood: dict[str, Any] | None = None  # its open entry in Broker.stats["floods"]
-
-
-class Broker:
-    """Relays frames between TCP clients on loopback; one thread, one selector, no per-client threads.
-
-    ``port=0`` lets the OS choose; :attr:`channel` is the string to give :class:`LocalBus`. Use
-    :meth:`start` to serve from a daemon thread (tests, ``measure_latency``) or :meth:`serve_forever` in a
-    process of its own (``hil bus``, ``hil run``). :meth:`stop` is idempotent and thread-safe.
-
-    Limits (keyword arguments, defaults the module constants): ``max_clients`` clients at once (the next is sent
-    a notice "the local bus has N clients already (limit N); ..." and closed); a client that reads nothing for
-    ``stall_timeout`` s while frames wait for it is disconnected; a client sending more than ``max_rate``
-    frames/s is read no faster and listed in ``stats["floods"]`` (``max_rate=0``: no limit).
-
-    :attr:`stats`: counters ``clients_total``, ``clients_refused``, ``clients_dropped_stalled``, ``frames_in``,
-    ``frames_out``, ``frames_dropped``, ``bad_records``, ``throttled`` (times a client was paused for its
-    rate); ``floods``, a list of ``{"client", "at", "t_s", "frames_per_s", "seconds", "frames"}`` (one per
-    episode: wall-clock start, seconds since the broker started, the rate the broker took from it over the
-    episode (the limit caps it), how long, frames); ``clients``, per peer ``{"frames_in", "frames_out",
-    "frames_dropped", "connected_at", "closed"}`` (open ones and the last 64 gone, ``closed`` None or why);
-    ``limits``.
-    """
-
-    def __init__(
-        self,
-        host: str = "127.0.0.1",
-        port: int = 0,
-        *,
-        allow_remote: bool = False,
-        max_clients: int = MAX_CLIENTS,
-        max_backlog: int = 1 << 18,
-        partial_timeout: float = 1.0,
-        stall_timeout: float = STALL_TIMEOUT_S,
-        max_rate: float = MAX_RATE_FPS,
-        listen_backlog: int = LISTEN_BACKLOG,
-        clock: Callable[[], float] = time.time,
-    ) -> None:
-        host = _check_host(host, allow_remote)
-        try:
-            self._listener = socket.create_server((host, port), backlog=max(listen_backlog, max_clients))
-        except OSError as err:
-            raise BusError(
-                f"cannot listen on {host}:{port} ({err.strerror or err}); choose another port or 0"
-            ) from err
-        self._listener.setblocking(False)
-        self.host, self.port = self._listener.getsockname()[:2]
-        self.max_clients = max_clients
-        self.max_backlog = max_backlog
-        self.partial_timeout = partial_timeout
-        self.stall_timeout = stall_timeout
-        self.max_rate = max_rate
-        self._budget = max(1, int(max_rate * RATE_WINDOW_S)) if max_rate else 0
-        self._clock = clock
-        self._t0 = time.monotonic()
-        self._sel = selectors.DefaultSelector()
-        self._sel.register(self._listener, selectors.EVENT_READ, None)
-        self._wake_r, self._wake_w = socket.socketpair()
-        self._wake_r.setblocking(False)
-        self._sel.register(self._wake_r, selectors.EVENT_READ, "wake")
-        self._clients: dict[socket.socket, _Client] = {}
-        self._refusing: dict[socket.socket, float] = {}
-        self._paused: set[_Client] = set()
-        self._next_housekeeping = 0.0
-        self._stopping = threading.Event()
-        self._closed = False
-        self._thread: threading.Thread | None = None
-        self.stats: dict[str, Any] = {
-            "clients_total": 0,
-            "clients_refused": 0,
-            "clients_dropped_stalled": 0,
-            "frames_in": 0,
-            "frames_out": 0,
-            "frames_dropped": 0,
-            "bad_records": 0,
-            "throttled": 0,
-            "floods": [],
-            "clients": {},
-            "limits": {"max_clients": max_clients, "max_rate_fps": max_rate, "stall_timeout_s": stall_timeout,
-                       "max_backlog_bytes": max_backlog},
-        }
-
-    @property
-    def channel(self) -> str:
-        """``HOST:PORT``, the channel string of :class:`LocalBus`."""
-        return f"{self.host}:{self.port}"
-
-    @property
-    def client_count(self) -> int:
-        return len(self._clients)
-
-    def refusal_text(self) -> str:
-        """What a client beyond :attr:`max_clients` is told before its connection is closed."""
-        return (f"the local bus has {len(self._clients)} clients already (limit {self.max_clients}); "
-                "stop one of them (a leftover `hil record`, `hil plant`, `hil ecu` or test) or start another "
-                "broker (`hil bus`)")
-
-    # -- lifecycle
-
-    def start(self) -> Broker:
-        """Serve from a daemon thread; returns self."""
-        if self._thread is None:
-            self._thread = threading.Thread(target=self.serve_forever, name="hil-broker", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """Stop serving, disconnect every client and close the port. Safe to call more than once."""
-        self._stopping.set()
-        try:
-            self._wake_w.send(b"x")
-        except OSError:
-            pass
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
-        if self._thread is None:
-            self._close()
-
-    def __enter__(self) -> Broker:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-    def serve_forever(self, should_stop: Callable[[], bool] | None = None, poll_s: float = 0.2) -> None:
-        """Relay until :meth:`stop` is called or ``should_stop()`` (polled every ``poll_s``) is true.
-
-        The relaying thread asks for SCHED_FIFO (as the nodes' loops do; not with ``HIL_NO_FIFO=1``): every
-        frame of a run passes through it, and at normal priority two spinning FIFO node loops on a two-core
-        machine could keep it off the CPU longer than the plant's 30 ms command timeout. It sleeps in
-        ``select`` between frames and a sender is capped at :data:`MAX_RATE_FPS`, so it cannot hog a core.
-        """
-        self.fifo = _thread_fifo(BROKER_PRIORITY)
-        try:
-            while not self._stopping.is_set():
-                if should_stop is not None and should_stop():
-                    break
-                timeout = poll_s
-                if self._paused:  # wake up when a paused sender may be read again
-                    timeout = min(timeout, max(0.0, min(c.paused_until or 0.0 for c in self._paused)
-                                               - time.monotonic()))
-                for key, events in self._sel.select(timeout=timeout):
-                    data = key.data
-                    if data is None:
-                        self._accept()
-                    elif data == "wake":
-                        try:
-                            self._wake_r.recv(64)
-                        except OSError:
-                            pass
-                    elif data == "refusing":
-                        self._drain_refused(key.fileobj)  # type: ignore[arg-type]
-                    else:
-                        client: _Client = data
-                        if events & selectors.EVENT_READ and client.sock in self._clients:
-                            self._read(client)
-                        if events & selectors.EVENT_WRITE and client.sock in self._clients:
-                            self._flush(client)
-                now = time.monotonic()
-                if now >= self._next_housekeeping or self._paused:
-                    self._next_housekeeping = now + HOUSEKEEPING_S
-                    self._housekeeping()
-        finally:
-            self._close()
-
-    def _housekeeping(self) -> None:
-        """Timers: incomplete records, stalled readers, paused senders, flood accounting, refused sockets."""
-        now = time.monotonic()
-        for client in list(self._clients.values()):
-            if client.partial_since is not None and now - client.partial_since > self.partial_timeout:
-                # a record split by TCP completes within milliseconds; a fragment left for longer is not ours
-                self.stats["bad_records"] += 1
-                self._drop(client, "incomplete record")
-                continue
-            if client.stalled_since is not None and now - client.stalled_since > self.stall_timeout:
-                self.stats["clients_dropped_stalled"] += 1
-                self._drop(client, f"read nothing for {self.stall_timeout:g} s with its queue full")
-                continue
-            if client.paused_until is not None and now >= client.paused_until:
-                client.paused_until = None
-                self._paused.discard(client)
-                self._set_events(client)
-            if now - client.rate_t0 >= 1.0:
-                self._close_rate_window(client, now)
-        for sock, until in list(self._refusing.items()):
-            if now >= until:
-                self._close_refused(sock)
-
-    def _close_rate_window(self, client: _Client, now: float) -> None:
-        elapsed = now - client.rate_t0
-        if client.throttled and elapsed > 0:
-            flood = client.flood
-            if flood is None and len(self.stats["floods"]) < _FLOODS_MAX:
-                start = now - elapsed
-                flood = client.flood = {
-                    "client": client.peer,
-                    "at": round(self._clock() - elapsed, 3),
-                    "t_s": round(start - self._t0, 3),
-                    "frames_per_s": 0,
-                    "seconds": 0.0,
-                    "frames": 0,
-                }
-                self.stats["floods"].append(flood)
-            if flood is not None:
-                flood["seconds"] = round(flood["seconds"] + elapsed, 3)
-                flood["frames"] += client.rate_n
-                flood["frames_per_s"] = round(flood["frames"] / max(flood["seconds"], RATE_WINDOW_S))
-        else:
-            client.flood = None  # a second within its rate ends an episode
-        client.rate_t0, client.rate_n, client.throttled = now, 0, False
-
-    def _close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        for client in list(self._clients.values()):
-            self._drop(client, "broker stopped")
-        for sock in list(self._refusing):
-            self._close_refused(sock)
-        for sock in (self._listener, self._wake_r, self._wake_w):
-            try:
-                self._sel.unregister(sock)
-            except (KeyError, ValueError):
-                pass
-            sock.close()
-        self._sel.close()
-
-    # -- clients
-
-    def _accept(self) -> None:
-        for _ in range(256):  # all that wait, not one per wake-up: a burst of connects is served at once
-            try:
-                sock, peer = self._listener.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:  # out of descriptors, say: try again on the next wake-up
-                return
-            if len(self._clients) >= self.max_clients:
-                self._refuse(sock)
-                continue
-            sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, CLIENT_SNDBUF)
-            except OSError:
-                pass
-            name = f"{peer[0]}:{peer[1]}"
-            info = {"frames_in": 0, "frames_out": 0, "frames_dropped": 0,
-                    "connected_at": round(self._clock(), 3), "closed": None}
-            known = self.stats["clients"]
-            known.pop(name, None)
-            known[name] = info
-            gone = [k for k, v in known.items() if v["closed"] is not None]
-            for k in gone[: max(0, len(gone) - _CLIENT_HISTORY)]:
-                del known[k]
-            now = time.monotonic()
-            client = _Client(sock, name, info, win_t0=now, rate_t0=now)
-            self._clients[sock] = client
-            self._sel.register(sock, selectors.EVENT_READ, client)
-            self.stats["clients_total"] += 1
-
-    def _refuse(self, sock: socket.socket) -> None:
-        """Tell a client beyond the limit why, then close it (after a moment, so the notice is not reset away)."""
-        self.stats["clients_refused"] += 1
-        try:
-            sock.setblocking(False)
-            sock.send(_notice(self.refusal_text()))
-            sock.shutdown(socket.SHUT_WR)
-        except OSError:
-            sock.close()
-            return
-        if len(self._refusing) >= _REFUSING_MAX:
-            sock.close()
-            return
-        self._refusing[sock] = time.monotonic() + _REFUSING_S
-        self._sel.register(sock, selectors.EVENT_READ, "refusing")
-
-    def _drain_refused(self, sock: socket.socket) -> None:
-        data = _recv_now(sock, 65536)  # whatever it sent is discarded, unread
-        if data == b"":
-            self._close_refused(sock)
-
-    def _close_refused(self, sock: socket.socket) -> None:
-        self._refusing.pop(sock, None)
-        try:
-            self._sel.unregister(sock)
-        except (KeyError, ValueError):
-            pass
-        sock.close()
-
-    def _drop(self, client: _Client, why: str = "left") -> None:
-        if self._clients.pop(client.sock, None) is None:
-            return
-        self._paused.discard(client)
-        if client.throttled:
-            self._close_rate_window(client, time.monotonic())
-        client.info["closed"] = why
-        if client.events:
-            try:
-                self._sel.unregister(client.sock)
-            except (KeyError, ValueError):
-                pass
-        client.sock.close()
-
-    def _set_events(self, client: _Client) -> None:
-        """Watch reads unless the client is paused, writes while its queue is not empty."""
-        events = (0 if client.paused_until is not None else selectors.EVENT_READ) | (
-            selectors.EVENT_WRITE if client.outbuf else 0
-        )
-        if events == client.events:
-            return
-        if not events:
-            self._sel.unregister(client.sock)
-        elif not client.events:
-            self._sel.register(client.sock, events, client)
-        else:
-            self._sel.modify(client.sock, events, client)
-        client.events = events
-
-    def _read(self, client: _Client) -> None:
-        size = RECORD.size
-        want = 65536
-        if self._budget:
-            now = time.monotonic()
-            if now - client.win_t0 >= RATE_WINDOW_S:
-                client.win_t0, client.win_n = now, 0
-            room = self._budget - client.win_n
-            if room <= 0:  # readable although its window's frames are all taken: it sends faster than max_rate
-                client.paused_until = client.win_t0 + RATE_WINDOW_S
-                self._paused.add(client)
-                client.throttled = True
-                self.stats["throttled"] += 1
-                self._set_events(client)
-                return
-            want = min(want, room * size - len(client.inbuf))
-        data = _recv_now(client.sock, want)
-        if data is None:
-            return
-        if not data:
-            self._drop(client)
-            return
-        buf = client.inbuf
-        buf += data
-        whole = len(buf) - len(buf) % size
-        if whole < len(buf):
-            if client.partial_since is None:
-                client.partial_since = time.monotonic()
-        else:
-            client.partial_since = None
-        if not whole:
-            return
-        stamp = self._clock()
-        stamped = bytearray(buf[:whole])
-        del buf[:whole]
-        for off in range(0, whole, size):
-            if not _record_ok(memoryview(stamped)[off : off + size]):
-                self.stats["bad_records"] += 1
-                self._drop(client, "malformed record")
-                return
-            struct.pack_into("<d", stamped, off, stamp)
-        count = whole // size
-        self.stats["frames_in"] += count
-        client.info["frames_in"] += count
-        client.win_n += count
-        client.rate_n += count
-        for other in list(self._clients.values()):
-            if other is client:
-                continue
-            if len(other.outbuf) + whole > self.max_backlog:
-                self.stats["frames_dropped"] += count
-                other.info["frames_dropped"] += count
-                if other.stalled_since is None:
-                    other.stalled_since = time.monotonic()
-                continue
-            other.outbuf += stamped
-            self.stats["frames_out"] += count
-            other.info["frames_out"] += count
-            self._flush(other)
-
-    def _flush(self, client: _Client) -> None:
-        if client.outbuf:
-            try:
-                sent = client.sock.send(client.outbuf)
-            except (BlockingIOError, InterruptedError):
-                sent = 0
-            except OSError:
-                self._drop(client, "connection lost")
-                return
-            del client.outbuf[:sent]
-            if not client.outbuf:
-                client.stalled_since = None
-            elif sent or client.stalled_since is None:
-                client.stalled_since = time.monotonic()  # queued, and the last byte the kernel took was now
-        self._set_events(client)
-
-
-def _recv_now(sock: socket.socket, n: int) -> bytes | None:
-    """What a non-blocking socket has now (at most ``n`` bytes): None when nothing yet, ``b""`` when the peer
-    closed or the socket failed."""
-    try:
-        return sock.recv(n)
-    except (BlockingIOError, InterruptedError):
-        return None
-    except OSError:
-        return b""
-
-
-BROKER_PRIORITY = 10  #: SCHED_FIFO priority of the relaying thread (the nodes' loops use 10 as well)
-
-
-def _thread_fifo(priority: int) -> bool:
-    """SCHED_FIFO for the calling thread where permitted; False (and nothing changed) otherwise."""
-    if os.environ.get("HIL_NO_FIFO", "").strip() not in ("", "0") or not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, PermissionError):
-        return False
-    return True
-
-
-def serve_in_process(channel_out: Any, stop: Any, port: int = 0) -> None:
-    """Child-process target: serve a broker; put its channel on ``channel_out``, and its stats at the end.
-
-    Stops when the ``stop`` event is set or the parent process goes away (no orphan brokers).
-    """
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the bus goes down
-    parent = os.getppid()
-    broker = Broker(port=port)
-    channel_out.put(("broker", "broker", os.getpid(), broker.channel))
-    broker.serve_forever(lambda: stop.is_set() or os.getppid() != parent)
-    channel_out.put(("broker-stats", "broker", os.getpid(), dict(broker.stats)))
 
 
 # ------------------------------------------------------------------------------------------ bus class
@@ -954,9 +402,9 @@ class LocalBus(can.BusABC):
             return can.Message(
                 timestamp=stamp,
                 arbitration_id=arb,
-                is_extended_id=bool(flags & _FLAG_EXTENDED),
-                is_remote_frame=bool(flags & _FLAG_REMOTE),
-                is_error_frame=bool(flags & _FLAG_ERROR),
+                is_extended_id=bool(flags & FLAG_EXTENDED),
+                is_remote_frame=bool(flags & FLAG_REMOTE),
+                is_error_frame=bool(flags & FLAG_ERROR),
                 dlc=dlc,
                 data=data8[:dlc],
                 channel=self.channel,
@@ -986,10 +434,10 @@ class LocalBus(can.BusABC):
                 if sock is None:
                     if deadline is not None and now >= deadline:
                         return None, False
-                    wait = 0.002 if self._pending is not None else max(0.001, self._next_attempt - now)
+                    pause = 0.002 if self._pending is not None else max(0.001, self._next_attempt - now)
                     if deadline is not None:
-                        wait = min(wait, deadline - now)
-                    time.sleep(max(0.0, wait))
+                        pause = min(pause, deadline - now)
+                    time.sleep(max(0.0, pause))
                     continue
             if sock is not self._rx_sock:  # a new connection: a fragment of the old one is no frame
                 del self._buf[len(self._buf) - len(self._buf) % RECORD.size :]
@@ -1039,7 +487,7 @@ class LocalBus(can.BusABC):
             del self._txbuf[:sent]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        record = _pack(msg, msg.timestamp or time.time())
+        record = pack(msg, msg.timestamp or time.time())
         with self._lock:
             if self.dead is not None:
                 raise can.CanOperationError(self.dead)
@@ -1118,68 +566,3 @@ class LocalBus(can.BusABC):
 # --------------------------------------------------------------------------------------------- latency
 
 
-def _latency_sender(channel: str, rate_hz: float, count: int, ready: Any) -> None:
-    from hil.run.rt import PeriodicLoop
-
-    with can.Bus(interface=INTERFACE, channel=channel) as bus:
-        ready.wait(10.0)
-
-        def tick(k: int, _t: float) -> bool:
-            stamp = time.perf_counter_ns()
-            bus.send(
-                can.Message(arbitration_id=0x7F0, data=stamp.to_bytes(8, "little"), is_extended_id=False)
-            )
-            return k + 1 < count
-
-        PeriodicLoop(1.0 / rate_hz, spin_margin_s=0.0003).run(tick)
-
-
-def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int = 200) -> dict[str, float]:
-    """One-way latency through a broker, sender and receiver in separate processes [us].
-
-    The sender (a spawned process, paced by :class:`hil.run.rt.PeriodicLoop`) puts ``perf_counter_ns()`` into each
-    frame; the receiver (this process) subtracts it from its own ``perf_counter_ns()`` on receipt. Both are
-    CLOCK_MONOTONIC on Linux, one clock for every process. The broker runs in a third process. Reads the wall
-    clock: for reports, not for assertions.
-    """
-    import numpy as np
-
-    ctx = multiprocessing.get_context("spawn")
-    info: Any = ctx.Queue()
-    stop = ctx.Event()
-    ready = ctx.Event()
-    broker = ctx.Process(target=serve_in_process, args=(info, stop), daemon=True)
-    broker.start()
-    sender = None
-    try:
-        _, _, _, channel = info.get(timeout=20.0)
-        count = int(rate_hz * seconds) + warmup
-        lat: list[int] = []
-        with can.Bus(interface=INTERFACE, channel=channel) as bus:
-            sender = ctx.Process(target=_latency_sender, args=(channel, rate_hz, count, ready), daemon=True)
-            sender.start()
-            ready.set()
-            while len(lat) < count:
-                msg = bus.recv(timeout=10.0)
-                if msg is None:
-                    break
-                lat.append(time.perf_counter_ns() - int.from_bytes(msg.data, "little"))
-        sender.join(10.0)
-    finally:
-        stop.set()
-        for proc in (sender, broker):
-            if proc is not None:
-                proc.join(5.0)
-                if proc.is_alive():
-                    proc.kill()
-                    proc.join(2.0)
-    arr = np.array(lat[warmup:], dtype=float) / 1000.0
-    if not arr.size:
-        raise BusError("no frames came back through the local bus; is loopback TCP available?")
-    return {
-        "rate_hz": rate_hz,
-        "frames": int(arr.size),
-        "p50_us": float(np.percentile(arr, 50)),
-        "p99_us": float(np.percentile(arr, 99)),
-        "max_us": float(arr.max()),
-    }

@@ -21,10 +21,12 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument("--breakdown", action="store_true", help="also time the parts of a lockstep run")
     p.set_defaults(func=cmd_main)
 
+
 def _fmt(v: Any) -> str:
     if isinstance(v, bool) or not isinstance(v, float):
         return str(v)
     return f"{v:.4g}" if abs(v) < 1e6 else f"{v:.3e}"
+
 
 def cmd_main(args: argparse.Namespace) -> int:
     mode = "smoke" if args.smoke else "quick" if args.quick else "full"

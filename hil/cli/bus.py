@@ -28,9 +28,11 @@ def add_subparser(sub: Any) -> None:
 
 VCAN_COMMANDS = ("modprobe vcan", "ip link add dev vcan0 type vcan", "ip link set up vcan0")
 
+
 @term_as_interrupt
 def cmd_bus(args: argparse.Namespace) -> int:
-    from hil.bus.local import Broker, measure_latency
+    from hil.bus.broker import Broker
+    from hil.bus.latency import measure_latency
 
     if args.latency:
         print(json.dumps(measure_latency(), indent=2))
@@ -51,6 +53,7 @@ def cmd_bus(args: argparse.Namespace) -> int:
         broker.stop()
     print(json.dumps(broker.stats), file=sys.stderr)
     return 0
+
 
 def cmd_vcan(args: argparse.Namespace) -> int:
     if not args.apply:

@@ -37,6 +37,7 @@ def _currents(items: Sequence[str] | None) -> list[float]:
             out.append(v)
     return out
 
+
 def add_subparser(sub: Any) -> None:
     """``hil calibrate``; found by :data:`hil.cli.COMMANDS`."""
     from hil.cli.common import bus_options
@@ -70,6 +71,7 @@ def add_subparser(sub: Any) -> None:
     bus_options(p)
     p.set_defaults(func=cmd_calibrate)
 
+
 def _check_out(path: str) -> Path:
     out = Path(path)
     parent = out.parent if str(out.parent) else Path(".")
@@ -80,6 +82,7 @@ def _check_out(path: str) -> Path:
     if not os.access(parent, os.W_OK):
         raise ConfigError(f"--out {out}: directory {parent} is not writable; choose another")
     return out
+
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from hil.cli.common import bus_spec, dbc_path

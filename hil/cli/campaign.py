@@ -22,6 +22,7 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_main)
 
+
 def cmd_main(args: argparse.Namespace) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in controllers:

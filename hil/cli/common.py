@@ -53,10 +53,12 @@ def bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="keep trying to reach the bus this long, e.g. while `hil bus` starts (default: 10)")
 
+
 def param_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--param", action="append", default=[], metavar="K=V",
                    help="controller gain, e.g. --param lam=3 --param k=0.1 (repeatable)")
     p.add_argument("--params", metavar="FILE.toml", help="controller gains from a TOML file of key = number")
+
 
 def scenario_options(p: argparse.ArgumentParser, duration_help: str) -> None:
     p.add_argument("--scenario", default="tracking", metavar="NAME|FILE.toml",
@@ -72,9 +74,12 @@ def scenario_options(p: argparse.ArgumentParser, duration_help: str) -> None:
                    help="ambient temperature in degC, -40..125 (default: the scenario's)")
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
 
+
 MAX_CHANNELS = 4  #: the DBC carries wheel pressures and commands for four channels
 
+
 MIN_RUN_S = 0.1  #: the shortest `hil run`: ten ECU periods
+
 
 def scenario_from_args(args: argparse.Namespace) -> Any:
     from hil.scenarios import scenario
@@ -104,6 +109,7 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
         sc = sc.with_(temperature_C=temperature)
     return sc
 
+
 def dbc_path(args: argparse.Namespace) -> str | None:
     """Load and validate --dbc now, so a bad file is a one-line error before any process starts.
 
@@ -124,6 +130,7 @@ def dbc_path(args: argparse.Namespace) -> str | None:
         logger.setLevel(level)
     return path
 
+
 def fault_schedule(args: argparse.Namespace, dbc: str | None) -> Any:
     path = getattr(args, "faults", None)
     if path is None:
@@ -133,12 +140,14 @@ def fault_schedule(args: argparse.Namespace, dbc: str | None) -> Any:
 
     return FaultSchedule.load(path, Codec(load_database(dbc)))
 
+
 def positive_duration(value: float | None, default: float | None) -> float | None:
     if value is None:
         return default
     if not (math.isfinite(value) and value > 0):
         raise ConfigError(f"--duration {value} must be a positive number of seconds, e.g. --duration 6")
     return value
+
 
 def pick_controllers(name: str, allow_all: bool) -> list[str]:
     from ecu import controller_names
@@ -152,6 +161,7 @@ def pick_controllers(name: str, allow_all: bool) -> list[str]:
         raise ConfigError(f"unknown controller {name!r}; choose one of {', '.join(known)}{extra}")
     return [name]
 
+
 def bus_spec(args: argparse.Namespace, may_start_broker: bool) -> Any:
     from hil.run.buses import resolve_bus
 
@@ -160,6 +170,7 @@ def bus_spec(args: argparse.Namespace, may_start_broker: bool) -> Any:
     return resolve_bus(
         args.bus, args.interface, args.channel, args.bitrate, may_start_broker=may_start_broker
     )
+
 
 def gains_from_args(args: argparse.Namespace, controllers: list[str]) -> dict[str, float]:
     """--params FILE then --param K=V (the command line wins), checked against every chosen law's gains."""
@@ -205,6 +216,7 @@ def gains_from_args(args: argparse.Namespace, controllers: list[str]) -> dict[st
         make_controller(name, **out)  # the values, checked by the law itself, before any bus is opened
     return out
 
+
 def table_from_args(args: argparse.Namespace, channels: int) -> tuple[Any, str | None]:
     path = getattr(args, "table", None)
     if path is None:
@@ -216,6 +228,7 @@ def table_from_args(args: argparse.Namespace, channels: int) -> tuple[Any, str |
         raise ConfigError(f"--table {path} holds {len(tables)} channel(s) but the ECU drives {channels}; "
                           f"calibrate {channels} channels or give --channels {len(tables)}")
     return tables[:channels] if len(tables) >= channels else tables, f"{path} ({meta})"
+
 
 def node_fault_schedule(args: argparse.Namespace, dbc: str | None, role: str, channels: int | None = None) -> Any:
     schedule = fault_schedule(args, dbc)
@@ -233,12 +246,14 @@ def node_fault_schedule(args: argparse.Namespace, dbc: str | None, role: str, ch
                           "`hil plant --faults`")
     return schedule
 
+
 def list_scenarios() -> int:
     from hil.scenarios import describe_builtins
 
     for name, desc in describe_builtins():
         print(f"{name:14s} {desc}")
     return 0
+
 
 def term_as_interrupt(fn: Any) -> Any:
     """SIGTERM (docker stop, kill, timeout) ends a standalone command the way Ctrl-C does: stats, flush."""

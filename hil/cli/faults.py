@@ -21,6 +21,7 @@ def add_subparser(sub: Any) -> None:
                    help="real processes over the default bus instead of lockstep (slower, timing not exact)")
     p.set_defaults(func=cmd_faults)
 
+
 def cmd_faults(args: argparse.Namespace) -> int:
     from hil.cli.common import out_dir, pick_controllers, positive_duration
     from hil.scenarios import scenario

@@ -76,7 +76,8 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
     faults = node_fault_schedule(args, dbc, role, sc.channels if role == "plant" else None)
     spec = bus_spec(args, may_start_broker=False)
     codec = Codec(load_database(dbc))
-    from hil.run.faults import FaultBus, InjectionLog, SensorFaults
+    from hil.run.faultbus import FaultBus, SensorFaults
+    from hil.run.faults import InjectionLog
 
     bus_faults = faults.for_bus(role, codec) if faults is not None else []
     inj = InjectionLog()
@@ -124,7 +125,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
                      should_stop=(lambda: bool(gone) or node.finished) if role == "plant" else (lambda: bool(gone)))
         except KeyboardInterrupt:
             interrupted = True
-        stats = loop.stats()
+        stats: dict[str, Any] = loop.stats()
         stats["node"] = dict(node.stats)
         stats["e2e"] = node.e2e_summary()
         stats["safety"] = node.safety()
@@ -156,9 +157,11 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         return 1
     return 1 if outages else 0
 
+
 @term_as_interrupt
 def cmd_plant(args: argparse.Namespace) -> int:
     return _run_node("plant", args)
+
 
 @term_as_interrupt
 def cmd_ecu(args: argparse.Namespace) -> int:

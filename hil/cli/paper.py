@@ -18,6 +18,7 @@ def add_subparser(subparsers: Any) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_main)
 
+
 def cmd_main(args: argparse.Namespace) -> int:
     names = args.experiments or list(EXPERIMENTS)
     t0 = time.perf_counter()

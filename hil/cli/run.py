@@ -50,10 +50,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     with sigterm_as_interrupt():  # SIGTERM anywhere in the run, analysis included, ends it as Ctrl-C does
         return _cmd_run(args, run)
 
+
 def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     controllers = pick_controllers(args.controller, allow_all=True)
     sc = scenario_from_args(args)
     duration = positive_duration(args.duration, sc.duration)
+    assert duration is not None  # the scenario always has one
     if duration < MIN_RUN_S:
         raise ConfigError(f"--duration {duration:g}: a run needs at least {MIN_RUN_S:g} s (the ECU has to see "
                           "valid pressures and demand before it controls), e.g. --duration 6")

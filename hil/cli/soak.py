@@ -20,6 +20,7 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_soak)
 
+
 def cmd_soak(args: argparse.Namespace) -> int:
     from hil.cli.common import pick_controllers, positive_duration
     from hil.scenarios import scenario

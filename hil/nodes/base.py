@@ -44,6 +44,7 @@ from hil.wire.e2e_receiver import E2EConfig, E2EReceiver, SmState, Status
 
 __all__ = ["SOAK_IDS", "TABLE_FREE_CONTROLLERS", "Node", "clamp", "ecu_side_reception", "frame_channels", "make_table"]
 
+
 MPA = 1.0e6
 MA = 1.0e-3
 TABLE_FREE_CONTROLLERS = frozenset({"smc", "pwm"})  #: controllers that take no calibration table
@@ -58,8 +59,10 @@ FAULT_DEMAND_LOST = 16
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
 DEMAND_PERIOD = 0.010  #: BrakePressureDemand cycle [s]: how far ahead BrakePressureDemandNext looks
 
+
 SOAK_IDS = {"plant": 0x7F0, "ecu": 0x7F1}
 """Test-only frame IDs of the soak sequence frames (not in the DBC; sent only when a node's ``soak`` is on)."""
+
 
 _GOOD = (Status.OK, Status.OKSOMELOST)
 _STATUS_STAT = {

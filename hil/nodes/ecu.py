@@ -98,7 +98,7 @@ class EcuNode(Node):
                 if len(table) not in (1, n):
                     raise ConfigError(f"{len(table)} calibration tables for {n} channels; give one per channel "
                                       "or one for all")
-                tables = list(table) * (n if len(table) == 1 else 1)
+                tables = [*table] * (n if len(table) == 1 else 1)
                 self.table_source = table_source or "given"
         self.tables = tables
         self.controller = controller

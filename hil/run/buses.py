@@ -19,6 +19,7 @@ if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load t
 
 VCAN_SYS = Path("/sys/class/net/vcan0")
 
+
 @dataclass
 class BusSpec:
     """How to open the run's bus: keyword arguments for ``can.Bus`` and whether a broker must be started."""
@@ -29,6 +30,7 @@ class BusSpec:
 
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, **{k: v for k, v in self.kwargs.items() if k != "preserve_timestamps"}}
+
 
 def resolve_bus(
     mode: str = "auto",
@@ -79,6 +81,7 @@ def resolve_bus(
         )
     return BusSpec("python-can", _kw(interface, channel, bitrate))
 
+
 def _kw(interface: str | None, channel: str | None, bitrate: int | None) -> dict[str, Any]:
     kw: dict[str, Any] = {}
     if interface is not None:
@@ -88,6 +91,7 @@ def _kw(interface: str | None, channel: str | None, bitrate: int | None) -> dict
     if bitrate is not None:
         kw["bitrate"] = bitrate
     return kw
+
 
 def open_bus(kwargs: dict[str, Any], connect_timeout: float = 0.0) -> can.BusABC:
     """``can.Bus(**kwargs)``, python-can's errors mapped to :class:`BusError` with a hint how to fix.

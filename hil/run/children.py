@@ -30,13 +30,16 @@ class RunOptions:
     rss_warmup_s: float = 5.0  #: when the "start" RSS is read, after the common start instant
     params: dict[str, float] | None = None  #: controller gains (--param / --params)
 
+
 def child_setup() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked by the runner while spawning us
     return os.getppid()
 
+
 def orphaned(parent: int) -> bool:
     return os.getppid() != parent
+
 
 def node_main(
     role: str,
@@ -60,7 +63,8 @@ def node_main(
     try:
         from hil.nodes import EcuNode, PlantNode
         from hil.run import rt
-        from hil.run.faults import FaultBus, FaultSchedule, InjectionLog, SensorFaults
+        from hil.run.faultbus import FaultBus, SensorFaults
+        from hil.run.faults import FaultSchedule, InjectionLog
         from hil.run.rt import PeriodicLoop
         from hil.wire.codec import Codec, load_database
 
@@ -133,7 +137,9 @@ def node_main(
     except Exception as err:  # report, do not hang the runner
         q.put(("error", role, os.getpid(), f"{type(err).__name__}: {err}"))
 
+
 FLUSH_EVERY_S = 0.2  #: the recorder pushes its log to the file at least this often
+
 
 def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
                    opts: RunOptions | None = None) -> None:

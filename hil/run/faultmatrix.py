@@ -36,6 +36,7 @@ from hil.wire import e2e
 
 __all__ = ["CASES", "Case", "frame_accounting", "run_matrix"]
 
+
 ECU_PERIOD_MS = 10.0
 REALTIME_SLACK_MS = 2.0  #: allowance for bus latency and loop jitter when judging real-time reaction bounds
 PLANT_TICK_MS = 1.0
@@ -44,7 +45,6 @@ _E2E_ANOMALY = frozenset({"REPEATED", "OKSOMELOST", "WRONGSEQUENCE", "ERROR", "N
 _ALARMS = _E2E_ANOMALY | {"VALID->INVALID", "INIT->INVALID", "TIMEOUT", "SAFE", "IMPLAUSIBLE", "CHANNEL_OFF",
                           "UNKNOWN_ID", "ERROR_FRAME"}
 _DAMAGING = frozenset({"dropped", "mutated"})  # the intact frame never reaches the bus
-
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,8 @@ def run_lockstep(
     """
     from hil.bus.sim import SimHub
     from hil.nodes import EcuNode, PlantNode, RecorderNode
-    from hil.run.faults import FaultBus, FaultSchedule, InjectionLog, SensorFaults
+    from hil.run.faultbus import FaultBus, SensorFaults
+    from hil.run.faults import FaultSchedule, InjectionLog
     from hil.wire.codec import Codec, load_database
 
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -17,6 +17,7 @@ def node_report(node: Any) -> dict[str, Any]:
     return {"stats": dict(node.stats), "e2e": node.e2e_summary(), "safety": node.safety(),
             "events": node.event_list()}
 
+
 def merge_reports(role: str, reports: list[dict[str, Any]]) -> dict[str, Any]:
     """One role's report over all its instances (a restarted node is a new instance)."""
     if not reports:
@@ -29,6 +30,7 @@ def merge_reports(role: str, reports: list[dict[str, Any]]) -> dict[str, Any]:
             "previous": [{k: v for k, v in r.items() if k != "events"} for r in reports[:-1]],
             "events": events}
 
+
 def write_events(out_dir: Path, nodes: dict[str, dict[str, Any]]) -> int:
     """DIR/events.jsonl: every node event (E2E status other than OK, transitions, timeouts ...), time order."""
     rows = []
@@ -40,6 +42,7 @@ def write_events(out_dir: Path, nodes: dict[str, dict[str, Any]]) -> int:
         for r in rows:
             fh.write(json.dumps(r) + "\n")
     return len(rows)
+
 
 def merge_fault_logs(out_dir: Path) -> None:
     """faults.<who>.jsonl of every process -> one DIR/faults.jsonl in time order (the parts are removed)."""
@@ -60,6 +63,7 @@ def merge_fault_logs(out_dir: Path) -> None:
         for r in rows:
             fh.write(json.dumps(r) + "\n")
 
+
 def read_fault_log(out_dir: Path) -> list[dict[str, Any]]:
     path = out_dir / "faults.jsonl"
     if not path.exists():
@@ -70,6 +74,7 @@ def read_fault_log(out_dir: Path) -> list[dict[str, Any]]:
 
 #: what a run writes into its output folder; a new run removes these first, so a folder never mixes two runs
 RUN_OUTPUTS = ("summary.json", "candump.log", "report.png", "events.jsonl", "faults.jsonl")
+
 
 def clear_outputs(out: Path, controllers: list[str]) -> list[str]:
     """Remove what an earlier run left in ``out`` (its files and its per-controller folders); returns them."""
@@ -88,6 +93,7 @@ def clear_outputs(out: Path, controllers: list[str]) -> list[str]:
         if d != out and not any(d.iterdir()):
             d.rmdir()  # only when empty: a user's own files are never deleted
     return removed
+
 
 def write_summary(out: Path, summary: dict[str, Any]) -> None:
     """summary.json, atomically (temp file + rename): a reader sees the old file or the whole new one."""

@@ -13,7 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hil.bus import local as localbus
+from hil.bus.broker import serve_in_process
 from hil.errors import BusError, HilError
 from hil.run.buses import BusSpec
 from hil.run.children import RunOptions, node_main, recorder_main
@@ -35,6 +35,7 @@ def sigint_ignored() -> Iterator[None]:
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
+
 @contextmanager
 def sigterm_as_interrupt() -> Iterator[None]:
     def handler(signum: int, frame: object) -> None:
@@ -49,6 +50,7 @@ def sigterm_as_interrupt() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, old)
+
 
 def reap(procs: list[Any], timeout: float = 5.0) -> list[str]:
     """Join every process; terminate, then kill, whatever is left. Returns notes on what had to be forced."""
@@ -67,6 +69,7 @@ def reap(procs: list[Any], timeout: float = 5.0) -> list[str]:
             p.join(2.0)
     return notes
 
+
 def rss_kb(pid: int) -> int | None:
     """Resident set size of process ``pid`` in kB (VmRSS of /proc/PID/status), None if unreadable."""
     try:
@@ -76,6 +79,7 @@ def rss_kb(pid: int) -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
+
 
 def run_realtime(
     sc: Scenario,
@@ -171,7 +175,7 @@ def run_realtime(
     try:
         with sigterm_as_interrupt():
             if spec.start_broker:
-                spawn("broker", localbus.serve_in_process, q, broker_stop)
+                spawn("broker", serve_in_process, q, broker_stop)
                 wait_for("broker", {"broker"}, READY_TIMEOUT_S)
             spawn("recorder", recorder_main, bus_kw, str(log_path), q, stop, opts)
             wait_for("ready", {"recorder"}, READY_TIMEOUT_S)
@@ -299,6 +303,7 @@ def run_realtime(
     if rss:
         out["rss_kB"] = rss
     return out
+
 
 def progress_bar(wait_for: Any, remaining: Any, duration: float, label: str, show: bool, start_ns: Any = None,
               supervise: Any = None, sample_rss: Any = None, rss_warmup_s: float = 5.0) -> None:

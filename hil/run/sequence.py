@@ -16,6 +16,7 @@ __all__ = ["SequenceChecker"]
 
 _WINDOW = 4096  # sequence numbers this far behind the newest are final: a missing one is lost
 
+
 class _Sender:
     __slots__ = ("seq_max", "missing", "order", "frames", "lost", "duplicated", "reordered", "tx_last", "between",
                  "dbc_frames", "dbc_lost", "dbc_extra", "first_seq")
@@ -29,6 +30,7 @@ class _Sender:
         self.tx_last: int | None = None
         self.between = 0  # DBC frames of this sender since its last sequence frame
         self.dbc_frames = self.dbc_lost = self.dbc_extra = 0
+
 
 class SequenceChecker(can.Listener):
     """Counts lost, duplicated and reordered frames from the soak sequence frames and the alive counters.

@@ -10,10 +10,14 @@ if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load t
 
 ALL_CONTROLLERS = ("pwm", "ol-lpd", "smc", "smc-lpd")
 
+
 PLANT_PERIOD = 0.001
+
 
 ECU_PERIOD = 0.01
 
+
 START_DELAY_S = 0.3  # from "everyone connected" to the common start instant
+
 
 READY_TIMEOUT_S = 30.0

@@ -1,0 +1,82 @@
+"""`hil bus --latency`: the local bus's one-way latency at a steady frame rate, broker and clients in
+processes of their own."""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from typing import Any
+
+import can
+import can.interfaces
+import can.util
+
+from hil.bus.broker import serve_in_process
+from hil.bus.record import INTERFACE
+from hil.errors import BusError
+
+
+def _latency_sender(channel: str, rate_hz: float, count: int, ready: Any) -> None:
+    from hil.run.rt import PeriodicLoop
+
+    with can.Bus(interface=INTERFACE, channel=channel) as bus:
+        ready.wait(10.0)
+
+        def tick(k: int, _t: float) -> bool:
+            stamp = time.perf_counter_ns()
+            bus.send(
+                can.Message(arbitration_id=0x7F0, data=stamp.to_bytes(8, "little"), is_extended_id=False)
+            )
+            return k + 1 < count
+
+        PeriodicLoop(1.0 / rate_hz, spin_margin_s=0.0003).run(tick)
+
+def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int = 200) -> dict[str, float]:
+    """One-way latency through a broker, sender and receiver in separate processes [us].
+
+    The sender (a spawned process, paced by :class:`hil.run.rt.PeriodicLoop`) puts ``perf_counter_ns()`` into each
+    frame; the receiver (this process) subtracts it from its own ``perf_counter_ns()`` on receipt. Both are
+    CLOCK_MONOTONIC on Linux, one clock for every process. The broker runs in a third process. Reads the wall
+    clock: for reports, not for assertions.
+    """
+    import numpy as np
+
+    ctx = multiprocessing.get_context("spawn")
+    info: Any = ctx.Queue()
+    stop = ctx.Event()
+    ready = ctx.Event()
+    broker = ctx.Process(target=serve_in_process, args=(info, stop), daemon=True)
+    broker.start()
+    sender = None
+    try:
+        _, _, _, channel = info.get(timeout=20.0)
+        count = int(rate_hz * seconds) + warmup
+        lat: list[int] = []
+        with can.Bus(interface=INTERFACE, channel=channel) as bus:
+            sender = ctx.Process(target=_latency_sender, args=(channel, rate_hz, count, ready), daemon=True)
+            sender.start()
+            ready.set()
+            while len(lat) < count:
+                msg = bus.recv(timeout=10.0)
+                if msg is None:
+                    break
+                lat.append(time.perf_counter_ns() - int.from_bytes(msg.data, "little"))
+        sender.join(10.0)
+    finally:
+        stop.set()
+        for proc in (sender, broker):
+            if proc is not None:
+                proc.join(5.0)
+                if proc.is_alive():
+                    proc.kill()
+                    proc.join(2.0)
+    arr = np.array(lat[warmup:], dtype=float) / 1000.0
+    if not arr.size:
+        raise BusError("no frames came back through the local bus; is loopback TCP available?")
+    return {
+        "rate_hz": rate_hz,
+        "frames": int(arr.size),
+        "p50_us": float(np.percentile(arr, 50)),
+        "p99_us": float(np.percentile(arr, 99)),
+        "max_us": float(arr.max()),
+    }
