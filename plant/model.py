@@ -20,9 +20,11 @@ import numpy as np
 
 from core.command import SAFE_COMMAND, ValveCommand, ValveMode
 from core.errors import ConfigError
+from plant.driver import on_voltage, pwm_on_ticks
 from plant.hydraulics import ChannelConstants, flow, seat_force
 from plant.params import PlantConfig
 from plant.profiles import Profile
+from plant.sensors import PressureSensor
 
 OFF = SAFE_COMMAND  #: every channel de-energised
 
@@ -75,8 +77,7 @@ class Plant:
         off = config.sensors.offset_max
         # one fixed offset per pressure sensor: index 0 the master, 1..n the wheels
         self._offsets = self._rng.uniform(-off, off, self.n + 1).tolist()
-        sp = config.sensors
-        self._lsb, self._sigma, self._fs = sp.lsb, sp.noise_sigma, sp.full_scale
+        self._read = PressureSensor.of(config.sensors).read
         self.set_temperature(config.temperature_C)
         self.commands: list[ValveCommand] = [OFF] * self.n
         self.reset()
@@ -121,13 +122,9 @@ class Plant:
         valve = self.config.valves[ch]
         if cmd.mode == ValveMode.OFF:
             return 0.0
-        if cmd.mode == ValveMode.PWM:
-            period = self.config.pwm_period_ticks
-            on_ticks = int(round(min(max(cmd.duty, 0.0), 1.0) * period))
-            if tick_in_period >= on_ticks:
-                return 0.0
-        v = self._Rcal[ch] * cmd.current
-        return min(max(v, 0.0), valve.V_supply)
+        if cmd.mode == ValveMode.PWM and tick_in_period >= pwm_on_ticks(cmd.duty, self.config.pwm_period_ticks):
+            return 0.0
+        return on_voltage(self._Rcal[ch], cmd.current, valve.V_supply)
 
     def step(self) -> PlantOutputs:
         """Advance one tick and return the outputs at its end."""
@@ -195,20 +192,10 @@ class Plant:
         return self.outputs
 
     # --- sensors ---------------------------------------------------------------------------------------------
-    def _gauss(self) -> float:
-        if not self._noise:
-            self._noise = self._rng.standard_normal(4096).tolist()
-        return self._noise.pop()
-
     def _measure(self, p: float, sensor: int) -> float:
         if not self._noise:
             self._noise = self._rng.standard_normal(4096).tolist()
-        m = p + self._offsets[sensor] + self._sigma * self._noise.pop()
-        if m < 0.0:
-            m = 0.0
-        elif m > self._fs:
-            m = self._fs
-        return round(m / self._lsb) * self._lsb
+        return self._read(p, self._offsets[sensor], self._noise.pop())
 
     def _outputs(self, pm: float) -> PlantOutputs:
         states = self.states

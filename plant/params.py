@@ -127,6 +127,9 @@ class SensorParams:
         return self.full_scale / (2**self.bits - 1)
 
 
+TEMPERATURE_RANGE_C = (-40.0, 125.0)  #: ambient temperatures the plant model is defined for [degC]
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """Everything the plant needs: one valve per channel (1 to 4), one wheel, sensors, ambient temperature."""
@@ -145,8 +148,9 @@ class PlantConfig:
             raise ConfigError(f"a plant has 1 to 4 channels, got {len(self.valves)}; give 1-4 valves")
         if self.substeps < 1:
             raise ConfigError(f"substeps must be >= 1, got {self.substeps}")
-        if not math.isfinite(self.temperature_C) or not -40.0 <= self.temperature_C <= 125.0:
-            raise ConfigError(f"temperature {self.temperature_C} degC is outside -40..125 degC")
+        lo, hi = TEMPERATURE_RANGE_C
+        if not math.isfinite(self.temperature_C) or not lo <= self.temperature_C <= hi:
+            raise ConfigError(f"temperature {self.temperature_C} degC is outside {lo:g}..{hi:g} degC")
 
 
 VALVE1 = ValveParams()

@@ -34,6 +34,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from plant.driver import on_voltage_array
 from plant.hydraulics import ChannelConstants
 from plant.params import PlantConfig, ValveParams, WheelParams
 
@@ -150,7 +151,7 @@ class VectorChannels:
 
     def driver_voltage(self, current_cmd: np.ndarray) -> np.ndarray:
         """Voltage-mode driver calibrated at the reference temperature (see plant/model.py)."""
-        return np.clip(self.Rcal * current_cmd, 0.0, self.V_supply)
+        return on_voltage_array(self.Rcal, current_cmd, self.V_supply)
 
     # --- stepping ----------------------------------------------------------------------------------------
     def step(self, pm_a: float, pm_b: float, volt: np.ndarray) -> None:

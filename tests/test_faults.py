@@ -238,14 +238,14 @@ def test_sensor_faults() -> None:
         Fault("sensor_drift", at=0.1, channel=3, rate=10.0, duration=0.1),
         Fault("sensor_noise", at=0.1, channel=0, sigma=0.5, duration=0.1),
     )
-    hook = SensorFaults(sched.sensor(), log, seed=1)
-    assert hook(0.05, [1.0, 2.0, 2.0, 2.0]) == [1.0, 2.0, 2.0, 2.0]
-    first = hook(0.1, [1.0, 2.0, 2.0, 2.0])
-    later = hook(0.15, [1.0, 2.5, 2.0, 2.0])
-    assert first[1] == 2.0 and later[1] == 2.0  # stuck at the reading it had
-    assert later[2] == pytest.approx(3.0) and later[3] == pytest.approx(2.5)
-    assert later[0] != 1.0
-    assert hook(0.25, [1.0, 2.0, 2.0, 2.0]) == [1.0, 2.0, 2.0, 2.0]
+    hook = SensorFaults(sched.sensor(), log, seed=1)  # readings in Pa, the schedule's values in MPa
+    assert hook(0.05, [1e6, 2e6, 2e6, 2e6]) == [1e6, 2e6, 2e6, 2e6]
+    first = hook(0.1, [1e6, 2e6, 2e6, 2e6])
+    later = hook(0.15, [1e6, 2.5e6, 2e6, 2e6])
+    assert first[1] == 2e6 and later[1] == 2e6  # stuck at the reading it had
+    assert later[2] == pytest.approx(3e6) and later[3] == pytest.approx(2.5e6)
+    assert later[0] != 1e6
+    assert hook(0.25, [1e6, 2e6, 2e6, 2e6]) == [1e6, 2e6, 2e6, 2e6]
     assert [r["action"] for r in log.records].count("started") == 4
     assert [r["action"] for r in log.records].count("ended") == 4
 

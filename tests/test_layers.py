@@ -173,3 +173,21 @@ def test_no_module_is_over_600_lines() -> None:
     long = {str(p.relative_to(ROOT)): n for p in project_modules().values()
             if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES}
     assert not long, f"modules over {MAX_LINES} lines (split them by what they do): {long}"
+
+
+#: modules of hil/ that are pure (no bus, no clock, no file, no process): what they may import
+PURE_HIL = {
+    "hil/sim": PURE_STDLIB | {"numpy", "core", "plant", "ecu", "hil.errors", "hil.sim"},
+    "hil/wire/e2e.py": PURE_STDLIB | {"crccheck", "hil.errors"},
+    "hil/wire/e2e_receiver.py": PURE_STDLIB | {"hil.wire.e2e"},
+    "hil/wire/plausibility.py": PURE_STDLIB | {"ecu", "hil.errors"},
+}
+
+
+@pytest.mark.parametrize("where", sorted(PURE_HIL))
+def test_pure_parts_of_hil_stay_pure(where: str) -> None:
+    path = ROOT / where
+    files = sorted(path.rglob("*.py")) if path.is_dir() else [path]
+    bad = [f"{p.relative_to(ROOT)}:{line}: imports {module}" for p in files for line, module, _ in _imports(p)
+           if not _allowed(module, PURE_HIL[where])]
+    assert files and not bad, "\n".join(bad)

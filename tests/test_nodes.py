@@ -13,6 +13,7 @@ import pytest
 from hil.nodes import EcuNode, PlantNode
 from hil.run.lockstep import run_lockstep
 from hil.scenarios import scenario
+from hil.sim.kernel import Schedule, simulate
 from hil.wire.codec import Codec, load_database
 
 CODEC = Codec(load_database())
@@ -31,15 +32,14 @@ def _lockstep(sc_name: str, controller: str, ticks: int, garbage: bool = False):
     try:
         plant = PlantNode(pbus, CODEC, sc)
         ecu = EcuNode(ebus, CODEC, sc.channels, controller)
-        for k in range(ticks):
-            t = k * 0.001
+
+        def foreign(k: int, t: float) -> None:
             if garbage and k % 7 == 0:  # foreign IDs, bad CRC, wrong length: counted, never fatal
                 xbus.send(can.Message(arbitration_id=0x200, data=b"\xff" * 8, is_extended_id=False))
                 xbus.send(can.Message(arbitration_id=0x100, data=b"\x00" * 3, is_extended_id=False))
                 xbus.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
-            if k % 10 == 0:
-                ecu.step(t)
-            plant.step(t)
+
+        def record(k: int, t: float) -> None:
             msg = rbus.recv(0.0)
             while msg is not None:
                 name = CODEC.name_of(msg.arbitration_id)
@@ -47,6 +47,9 @@ def _lockstep(sc_name: str, controller: str, ticks: int, garbage: bool = False):
                     frames[name] += 1
                     times.setdefault(name, []).append(msg.timestamp)
                 msg = rbus.recv(0.0)
+
+        simulate(Schedule.from_codec(CODEC), ticks, before=foreign, ecu=lambda j, t: ecu.step(t),
+                 plant=lambda k, t: plant.step(t), after=record)
     finally:
         for bus in (pbus, ebus, rbus, xbus):
             bus.shutdown()

@@ -40,6 +40,7 @@ import numpy as np
 
 from ecu import Measurement, make_controller
 from hil.sim.experiments import ramp_to
+from hil.sim.kernel import Schedule, simulate
 from plant import VALVE1, Plant, PlantConfig, ValveCommand
 
 MPA = 1.0e6
@@ -116,14 +117,15 @@ def ecu_node_step_us(table: Any, periods: int = 300) -> float:
         plant = PlantNode(pbus, codec, sc)
         ecu = EcuNode(ebus, codec, sc.channels, "smc-lpd", table=table)
         clock = time.perf_counter_ns
-        for k in range((periods + 20) * 10):
-            t = k * 1e-3
-            if k % 10 == 0:
-                t0 = clock()
-                ecu.step(t)
-                if k >= 200:
-                    samples.append(clock() - t0)
-            plant.step(t)
+        sched = Schedule.from_codec(codec)
+
+        def ecu_step(j: int, t: float) -> None:
+            t0 = clock()
+            ecu.step(t)
+            if j >= 20:  # the first periods start the E2E receivers up
+                samples.append(clock() - t0)
+
+        simulate(sched, (periods + 20) * sched.every, ecu=ecu_step, plant=lambda k, t: plant.step(t))
     return statistics.median(samples) / 1e3
 
 
@@ -158,7 +160,7 @@ def lockstep_breakdown(table: Any, scenario_name: str = "tracking-1ch", duration
     from hil.nodes import EcuNode, PlantNode, RecorderNode
     from hil.run.lockstep import run_lockstep
     from hil.scenarios import scenario
-    from hil.wire.codec import Codec
+    from hil.wire.codec import Codec, load_database
     from hil.wire.e2e_receiver import E2EReceiver
 
     targets: dict[str, tuple[Any, str]] = {
@@ -196,7 +198,7 @@ def lockstep_breakdown(table: Any, scenario_name: str = "tracking-1ch", duration
     finally:
         for label, (cls, attr) in targets.items():
             setattr(cls, attr, originals[label])
-    ticks = int(round(duration / 1e-3))
+    ticks = Schedule.from_codec(Codec(load_database())).ticks(duration)
     wall_us = float(res["timing"]["wall_s"]) * 1e6
     msg_us = _message_us()
     frames = int(res["recorder"]["frames"])

@@ -22,16 +22,19 @@ from typing import Any
 
 import numpy as np
 
-from ecu import Measurement, make_controller
+from ecu import ECU_PERIOD, Measurement, make_controller
 from hil.errors import ConfigError
 from hil.scenarios import scenario
 from hil.sim.experiments import calibrate
-from plant.params import VALVE1, SensorParams, ValveParams
+from hil.sim.kernel import Schedule, simulate
+from plant.driver import pwm_on_ticks_array
+from plant.params import VALVE1, PlantConfig, SensorParams, ValveParams
+from plant.sensors import PressureSensor
 from plant.vector import VectorChannels
 
 MPA = 1.0e6
-ECU_EVERY = 10
-TICK = 1.0e-3  #: the vectorised plant's tick [s] (VectorChannels' default)
+TICK = PlantConfig.tick  #: the vectorised plant's tick [s] (VectorChannels' default)
+ECU_EVERY = round(ECU_PERIOD / TICK)  #: plant ticks per ECU period
 MIN_SAMPLES = 10
 """Fewest tracking samples (one per ECU period after the first) an RMSE is computed from; fewer is refused."""
 MIN_DURATION = (MIN_SAMPLES * ECU_EVERY + 1) * TICK  #: the shortest --duration that gives MIN_SAMPLES [s]
@@ -104,51 +107,49 @@ def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str
     if controller not in ("smc", "pwm"):
         kw["table"] = calibrate(VALVE1, [0.10 + 0.02 * k for k in range(11)])
     ctrls = [make_controller(controller, **kw) for _ in range(n)]
-    ticks = int(round(duration / ch.tick))
-    tick = ch.tick
+    sched = Schedule.of(ch.tick, ECU_PERIOD)
+    every = sched.every
+    pwm_period = PlantConfig.pwm_period_ticks
+    sensor = PressureSensor.of(sp)
     master = sc.master
+    st: dict[str, Any] = {"on_ticks": np.zeros(n), "drive": np.zeros(n), "volt": np.zeros(n), "pwm_any": False,
+                          "pm_meas": [0.0] * n, "pw_meas": np.zeros(n), "err2": np.zeros(n), "count": 0}
+    temps_f = [float(t) for t in temps]
     mode = np.zeros(n, dtype=int)
     cur = np.zeros(n)
     duty = np.zeros(n)
-    on_ticks = np.zeros(n)
-    drive = np.zeros(n)
-    volt = np.zeros(n)
-    pwm_any = False
-    pm_meas = [0.0] * n
-    pw_meas = np.zeros(n)
-    err2 = np.zeros(n)
-    count = 0
-    temps_f = [float(t) for t in temps]
-    for k in range(ticks):
-        t = k * tick
-        phase = k % ECU_EVERY
-        if phase == 0:
-            ref = sc.reference.value(t)
-            ref_rate = sc.reference.rate(t)
-            if k > 0:
-                err2 += (pw_meas - ref) ** 2
-                count += 1
-            pw_list = pw_meas.tolist()
-            for j, c in enumerate(ctrls):
-                cmd = c.step(Measurement(pm_meas[j], pw_list[j], ref, temps_f[j], ref_rate))
-                mode[j], cur[j], duty[j] = cmd.mode, cmd.current, cmd.duty
-            drive = ch.driver_voltage(cur)
-            # coil on for the whole period in current mode, for the first round(duty * 10) ticks in PWM mode
-            on_ticks = np.where(mode == 1, ECU_EVERY, np.where(mode == 2,
-                                np.rint(np.clip(duty, 0.0, 1.0) * ECU_EVERY), 0))
-            pwm_any = bool(np.any(mode == 2))
-            volt = np.where(on_ticks > 0, drive, 0.0)
-            if progress is not None:
-                progress(ECU_EVERY)
-        elif pwm_any:
-            volt = np.where(phase < on_ticks, drive, 0.0)
-        pm_b = master.value(t + tick)
-        ch.step(master.value(t), pm_b, volt)
-        if phase == ECU_EVERY - 1:  # what the ECU will read at the next tick
-            noise = sp.noise_sigma * rng.standard_normal((2, n))
-            raw = np.stack([np.full(n, pm_b), ch.pw]) + offsets + noise
-            q = np.round(np.clip(raw, 0.0, sp.full_scale) / sp.lsb) * sp.lsb
-            pm_meas, pw_meas = q[0].tolist(), q[1]
+
+    def ecu_step(j: int, t: float) -> None:  # the direct link: every law on the readings of the tick before
+        ref = sc.reference.value(t)
+        ref_rate = sc.reference.rate(t)
+        if j > 0:
+            st["err2"] += (st["pw_meas"] - ref) ** 2
+            st["count"] += 1
+        pm_meas, pw_list = st["pm_meas"], st["pw_meas"].tolist()
+        for c_j, c in enumerate(ctrls):
+            cmd = c.step(Measurement(pm_meas[c_j], pw_list[c_j], ref, temps_f[c_j], ref_rate))
+            mode[c_j], cur[c_j], duty[c_j] = cmd.mode, cmd.current, cmd.duty
+        st["drive"] = ch.driver_voltage(cur)
+        # the plant's driver (plant.driver): on for the whole period in current mode, PWM at tick resolution
+        st["on_ticks"] = np.where(mode == 1, pwm_period, np.where(mode == 2, pwm_on_ticks_array(duty, pwm_period), 0))
+        st["pwm_any"] = bool(np.any(mode == 2))
+        st["volt"] = np.where(st["on_ticks"] > 0, st["drive"], 0.0)
+        if progress is not None:
+            progress(every)
+
+    def plant_step(k: int, t: float) -> None:
+        phase = k % every
+        if phase and st["pwm_any"]:
+            st["volt"] = np.where(phase % pwm_period < st["on_ticks"], st["drive"], 0.0)
+        pm_b = master.value(t + sched.tick)
+        ch.step(master.value(t), pm_b, st["volt"])
+        if phase == every - 1:  # what the ECU reads at the next tick: the plant's sensors (plant.sensors)
+            noise = rng.standard_normal((2, n))
+            q = sensor.read_array(np.stack([np.full(n, pm_b), ch.pw]), offsets, noise)
+            st["pm_meas"], st["pw_meas"] = q[0].tolist(), q[1]
+
+    simulate(sched, sched.ticks(duration), ecu=ecu_step, plant=plant_step)
+    err2, count = st["err2"], st["count"]
     if count < MIN_SAMPLES:  # an RMSE of nothing would read as a perfect 0.0
         raise ConfigError(f"--duration {duration} s gives {count} tracking sample(s) (one per 10 ms ECU period); "
                           f"an RMSE needs at least {MIN_SAMPLES}: give --duration {MIN_DURATION:g} or more")

@@ -71,7 +71,7 @@ def scenario_options(p: argparse.ArgumentParser, duration_help: str) -> None:
                    help="comma-separated valve presets, one channel each (1..4), e.g. valve1,valve2; "
                    "default: the scenario's")
     p.add_argument("--temperature", type=float, metavar="DEGC",
-                   help="ambient temperature in degC, -40..125 (default: the scenario's)")
+                   help="ambient temperature in degC, within the plant's -40..125 (default: the scenario's)")
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
 
 
@@ -104,8 +104,11 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
         sc = sc.with_(valves=names)
     temperature = getattr(args, "temperature", None)
     if temperature is not None:
-        if not (math.isfinite(temperature) and -40.0 <= temperature <= 125.0):
-            raise ConfigError(f"--temperature {temperature} degC is outside the plant's -40..125 degC")
+        from plant.params import TEMPERATURE_RANGE_C
+
+        lo, hi = TEMPERATURE_RANGE_C
+        if not (math.isfinite(temperature) and lo <= temperature <= hi):
+            raise ConfigError(f"--temperature {temperature} degC is outside the plant's {lo:g}..{hi:g} degC")
         sc = sc.with_(temperature_C=temperature)
     return sc
 

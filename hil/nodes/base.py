@@ -45,8 +45,6 @@ from hil.wire.e2e_receiver import E2EConfig, E2EReceiver, SmState, Status
 __all__ = ["SOAK_IDS", "TABLE_FREE_CONTROLLERS", "Node", "clamp", "ecu_side_reception", "frame_channels", "make_table"]
 
 
-MPA = 1.0e6
-MA = 1.0e-3
 TABLE_FREE_CONTROLLERS = frozenset({"smc", "pwm"})  #: controllers that take no calibration table
 
 
@@ -57,7 +55,6 @@ FAULT_IMPLAUSIBLE = 4
 FAULT_COMMAND_LIMITED = 8
 FAULT_DEMAND_LOST = 16
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
-DEMAND_PERIOD = 0.010  #: BrakePressureDemand cycle [s]: how far ahead BrakePressureDemandNext looks
 
 
 SOAK_IDS = {"plant": 0x7F0, "ecu": 0x7F1}
@@ -173,13 +170,21 @@ class Node:
             "rx_invalid": 0,
         }
 
+    def cycle_of(self, name: str) -> float:
+        """The DBC's cycle time of message ``name`` [s]; ConfigError if the DBC gives it none."""
+        cycle = self.codec.cycle_time_s(name)
+        if cycle is None:
+            raise ConfigError(f"the DBC gives {name} no cycle time (GenMsgCycleTime); this node needs one")
+        return cycle
+
     # -- sending
 
     def send(self, name: str, signals: dict[str, float], t_s: float) -> bool:
-        """Encode and send one frame of ``name``; False (and counted) when encoding or the bus refused it."""
+        """Encode and send one frame of ``name`` from SI values, saturated to the DBC's ranges
+        (:meth:`hil.wire.codec.Codec.encode_si`); False (and counted) when encoding or the bus refused it."""
         counter = self._tx_counter.get(name, 0)
         try:
-            data = self.codec.encode(name, signals, counter)
+            data = self.codec.encode_si(name, signals, counter)
         except CodecError:
             self.stats["tx_encode_errors"] += 1
             return False
@@ -214,7 +219,7 @@ class Node:
         self.events.append((round(t_s, 6), what, where, detail))
 
     def _consume(self, name: str, values: dict[str, float], t_s: float) -> bool:
-        """Use the values of a frame the state machine passed; False if they are implausible."""
+        """Use the values (SI) of a frame the state machine passed; False if they are implausible."""
         raise NotImplementedError
 
     def _temperature(self, values: dict[str, float], t_s: float) -> float | None:
@@ -275,7 +280,7 @@ class Node:
                     stats["rx_not_valid"] += 1
                 continue
             try:
-                _, values = self.codec.decode(msg.arbitration_id, data)
+                _, values = self.codec.decode_si(msg.arbitration_id, data)  # SI from here on
             except CodecError:  # cannot happen for an 8-byte frame of a known ID; counted if it does
                 stats["rx_decode_errors"] += 1
                 continue

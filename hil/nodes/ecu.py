@@ -8,17 +8,16 @@ from typing import Any
 
 import can
 
+from core.units import MPA
 from ecu import SAFE_COMMAND, Command, make_controller
 from ecu.calibration import CalibrationTable, nominal
 from hil.errors import ConfigError
 from hil.nodes.base import (
-    DEMAND_PERIOD,
     FAULT_COMMAND_LIMITED,
     FAULT_DEMAND_LOST,
     FAULT_IMPLAUSIBLE,
     FAULT_SENSOR_INVALID,
     FAULT_SENSOR_TIMEOUT,
-    MPA,
     STATE_INIT,
     STATE_RUN,
     STATE_SAFE,
@@ -77,8 +76,9 @@ class EcuNode(Node):
         consumed = ecu_side_reception(codec, self.PERIOD, n, ("BrakePressureDemand", "BrakePressureDemandNext"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
         # what the ECU's frames can carry, from the DBC
-        self._ref_max = codec.signal_range("EcuStatusA", "PressureRef1")[1] * MPA
-        self._i_max_ma = codec.signal_range("ValveCommandA", "CoilCurrentCmd1")[1]
+        self._ref_max = codec.signal_range_si("EcuStatusA", "PressureRef1")[1]
+        self._i_max = codec.signal_range_si("ValveCommandA", "CoilCurrentCmd1")[1]
+        self.demand_period = self.cycle_of("BrakePressureDemand")  #: how far ahead BrakePressureDemandNext looks
         self.n = n
         self.limits = limits
         kw: dict[str, Any] = dict(params or {})
@@ -143,14 +143,14 @@ class EcuNode(Node):
 
     def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
         if name == "PlantPressures":
-            pm = v["MasterPressure"] * MPA
+            pm = v["MasterPressure"]
             problem = plausibility.master_problem(pm, self.limits)
             if problem is not None:
                 self.event(t_s, "IMPLAUSIBLE", name, problem)
                 return False
             any_ok = False
             for ch in range(self.n):
-                pw = v[f"WheelPressure{ch + 1}"] * MPA
+                pw = v[f"WheelPressure{ch + 1}"]
                 problem = plausibility.pressure_problem(pm, pw, self.limits)
                 if problem is None:
                     self.pw[ch] = pw
@@ -167,7 +167,7 @@ class EcuNode(Node):
             prefix = "PressureDemand" if name == "BrakePressureDemand" else "PressureDemandNext"
             values = []
             for ch in range(self.n):
-                d = v[f"{prefix}{ch + 1}"] * MPA
+                d = v[f"{prefix}{ch + 1}"]
                 if not (math.isfinite(d) and 0.0 <= d <= self.limits.ref_max):
                     self.event(t_s, "IMPLAUSIBLE", name, f"{prefix}{ch + 1} {d / MPA!r} MPa")
                     return False
@@ -251,7 +251,7 @@ class EcuNode(Node):
             f = self._look_ahead_fraction(t_s)
             self.refs = [clamp(self.demand[ch] + f * (self.demand_next[ch] - self.demand[ch]), 0.0,
                                 self._ref_max) for ch in range(self.n)]
-            rates = [(self.demand_next[ch] - self.demand[ch]) / DEMAND_PERIOD for ch in range(self.n)]
+            rates = [(self.demand_next[ch] - self.demand[ch]) / self.demand_period for ch in range(self.n)]
         else:
             self.refs = [clamp(self.demand[ch], 0.0, self._ref_max) for ch in range(self.n)]
         commands: list[Command] = []
@@ -290,10 +290,10 @@ class EcuNode(Node):
         if stamp is None:
             return 0.5
         age = self.epoch + t_s - stamp
-        if not -0.001 <= age <= 3.0 * DEMAND_PERIOD:
+        if not -0.001 <= age <= 3.0 * self.demand_period:
             self.stats["demand_age_implausible"] = self.stats.get("demand_age_implausible", 0) + 1
             return 0.5
-        return clamp((age - 0.5 * DEMAND_PERIOD) / DEMAND_PERIOD, 0.0, 1.0)
+        return clamp((age - 0.5 * self.demand_period) / self.demand_period, 0.0, 1.0)
 
     def _update_channels(self, t_s: float) -> None:
         """Turn a channel off on an implausible reading; back on after ``resume_periods`` good periods."""
@@ -317,18 +317,16 @@ class EcuNode(Node):
             sig: dict[str, float] = {}
             for ch in channels:
                 c = self.commands[ch - 1]
-                ma = c.current * 1000.0
-                duty = c.duty * 100.0
-                if not (0.0 <= ma <= self._i_max_ma and 0.0 <= duty <= 100.0):
-                    limited = True
+                if not (0.0 <= c.current <= self._i_max and 0.0 <= c.duty <= 1.0):
+                    limited = True  # sent saturated to what the frame carries (Node.send); NaN as 0
                 mode = int(c.mode) if int(c.mode) in (0, 1, 2) else 0
-                sig[f"CoilCurrentCmd{ch}"] = clamp(ma, 0.0, self._i_max_ma) if math.isfinite(ma) else 0.0
+                sig[f"CoilCurrentCmd{ch}"] = c.current if math.isfinite(c.current) else 0.0
                 sig[f"ValveMode{ch}"] = mode
-                sig[f"PwmDuty{ch}"] = round(clamp(duty, 0.0, 100.0)) if math.isfinite(duty) else 0
+                sig[f"PwmDuty{ch}"] = c.duty if math.isfinite(c.duty) else 0.0
             self.send(name, sig, t_s)
         if limited:
             self.faults |= FAULT_COMMAND_LIMITED
-        refs = [r / MPA for r in self.refs]
+        refs = self.refs
         status: dict[str, float] = {
             "ActiveController": self.controller_raw,
             "EcuFaults": self.faults & 0x1F,

@@ -23,7 +23,7 @@ import can
 
 from core.command import ValveCommand, ValveMode
 from hil.errors import ConfigError
-from hil.nodes.base import MA, MPA, Node, clamp, frame_channels
+from hil.nodes.base import Node, frame_channels
 from hil.scenarios import Scenario
 from hil.sim.lockstep import build_plant
 from hil.wire import plausibility
@@ -33,7 +33,6 @@ from plant.profiles import Profile
 
 __all__ = ["PlantNode", "RIG_END", "RIG_RUN", "RIG_WAIT", "SensorHook", "START_MODES"]
 
-DEMAND_PERIOD = 0.010  #: BrakePressureDemand(Next) cycle [s]; Next carries the demand this far ahead
 
 RIG_WAIT, RIG_RUN, RIG_END = 0, 1, 2  #: RigState values (BrakePressureDemand)
 START_MODES = ("ecu", "now")
@@ -103,13 +102,8 @@ class PlantNode(Node):
         self.finished = False
         self._demand_names = [f"PressureDemand{ch}" for ch in range(1, 5)]
         self._next_names = [f"PressureDemandNext{ch}" for ch in range(1, 5)]
-        # what the frames can carry, from the DBC: readings beyond it are clamped there, not refused
-        self._p_max_master = codec.signal_range("PlantPressures", "MasterPressure")[1]
-        self._p_max_wheel = codec.signal_range("PlantPressures", "WheelPressure1")[1]
-        self._p_max_demand = codec.signal_range("BrakePressureDemand", "PressureDemand1")[1]
-        self._i_max_ma = codec.signal_range("PlantStatusA", "CoilCurrent1")[1]
-        self._x_max_mm = codec.signal_range("PlantStatusA", "SpoolPosition1")[1]
-        self._t_range = codec.signal_range("AmbientTemperature", "AmbientTemperature")
+        # how far ahead BrakePressureDemandNext looks: one cycle of the demand frames (the DBC's)
+        self.demand_period = self.cycle_of("BrakePressureDemand")
         self.timeout_ticks = max(1, int(round(command_timeout_s / self.tick_s)))
         self.commands: list[ValveCommand] = [ValveCommand() for _ in range(self.n)]
         self._received: list[ValveCommand] = list(self.commands)
@@ -155,8 +149,8 @@ class PlantNode(Node):
             if ch > self.n:
                 continue
             mode = v[f"ValveMode{ch}"]
-            current = v[f"CoilCurrentCmd{ch}"] * MA
-            duty = v[f"PwmDuty{ch}"] / 100.0
+            current = v[f"CoilCurrentCmd{ch}"]
+            duty = v[f"PwmDuty{ch}"]
             problem = plausibility.command_problem(mode, current, duty, self.limits)
             if problem is not None:
                 self.event(t_s, "IMPLAUSIBLE", name, problem)
@@ -214,13 +208,14 @@ class PlantNode(Node):
             self._dirty = False
         o = self.plant.step()
         self.outputs = o
-        readings = [o.pm_meas / MPA, *(p / MPA for p in o.pw_meas)]
+        readings = [o.pm_meas, *o.pw_meas]
         if self.sensor_hook is not None:
             readings = self.sensor_hook(t_s, readings)
         if plausibility.finite(*readings):
-            sig: dict[str, float] = {"MasterPressure": clamp(readings[0], 0.0, self._p_max_master)}
+            # a reading beyond what the frame carries is sent saturated (Node.send), not refused
+            sig: dict[str, float] = {"MasterPressure": readings[0]}
             for name, p in zip(self._wheel_names, readings[1:]):
-                sig[name] = clamp(p, 0.0, self._p_max_wheel)
+                sig[name] = p
             self.send("PlantPressures", sig, t_s)
         else:
             # A sensor that reads NaN/inf has no CAN value: the frame is not sent, the ECU sees it missing.
@@ -238,7 +233,7 @@ class PlantNode(Node):
         if k // 100 != self._slot100:
             self._slot100 = k // 100
             self.send(
-                "AmbientTemperature", {"AmbientTemperature": clamp(o.temperature_meas, *self._t_range)}, t_s
+                "AmbientTemperature", {"AmbientTemperature": o.temperature_meas}, t_s
             )
         self.ticks += 1
 
@@ -253,7 +248,7 @@ class PlantNode(Node):
             if self.duration is not None and t_sc >= self.duration - 1e-9:
                 state = RIG_END
                 self.finished = True
-            t_next = t_sc + DEMAND_PERIOD if state == RIG_RUN else t_sc
+            t_next = t_sc + self.demand_period if state == RIG_RUN else t_sc
         self.rig_state = state
         now = self._demand_value(t_sc)
         ahead = self._demand_value(t_next)
@@ -265,8 +260,8 @@ class PlantNode(Node):
                   {name: (ahead if ch < self.n else 0.0) for ch, name in enumerate(self._next_names)}, t_s)
 
     def _demand_value(self, t_sc: float) -> float:
-        d = self.scenario.demand.value(t_sc) / MPA
-        return clamp(d, 0.0, self._p_max_demand) if math.isfinite(d) else 0.0
+        d = self.scenario.demand.value(t_sc)
+        return max(d, 0.0) if math.isfinite(d) else 0.0  # [Pa]; above the frame's range it is sent saturated
 
     def _send_status(self, t_s: float) -> None:
         o = self.outputs
@@ -274,8 +269,8 @@ class PlantNode(Node):
             sig: dict[str, float] = {}
             for ch in channels:
                 i = ch - 1
-                sig[f"CoilCurrent{ch}"] = clamp(o.i[i] * 1000.0, 0.0, self._i_max_ma)
-                sig[f"SpoolPosition{ch}"] = clamp(o.x[i] * 1000.0, 0.0, self._x_max_mm)
+                sig[f"CoilCurrent{ch}"] = o.i[i]
+                sig[f"SpoolPosition{ch}"] = o.x[i]
                 sig[f"Deenergised{ch}"] = int(self.timed_out[i] or self.commands[i].mode == ValveMode.OFF)
                 sig[f"CommandTimeout{ch}"] = int(self.timed_out[i])
             self.send(name, sig, t_s)

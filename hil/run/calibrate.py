@@ -46,12 +46,12 @@ from typing import Any
 import can
 import numpy as np
 
+from core.units import MA, MPA
 from ecu.calibration import CalibrationTable
 from hil.errors import BusError, ConfigError, HilError
 from hil.nodes.base import (
     FAULT_SENSOR_INVALID,
     FAULT_SENSOR_TIMEOUT,
-    MPA,
     STATE_RUN,
     STATE_SAFE,
     Node,
@@ -151,7 +151,6 @@ class CalibrateNode(Node):
         # an ECU's own frames (ValveCommandA, EcuStatusA) are consumed only to notice a second ECU on the bus
         consumed = ecu_side_reception(codec, self.PERIOD, n, ("ValveCommandA", "EcuStatusA"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
-        self._i_max_ma = codec.signal_range("ValveCommandA", "CoilCurrentCmd1")[1]  # the DBC's range
         self.n = n
         self.currents_mA = cur
         self.min_hold_s = float(min_hold_s)
@@ -194,8 +193,8 @@ class CalibrateNode(Node):
 
     def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
         if name == "PlantPressures":
-            pm = v["MasterPressure"] * MPA
-            pws = [v[f"WheelPressure{ch + 1}"] * MPA for ch in range(self.n)]
+            pm = v["MasterPressure"]
+            pws = [v[f"WheelPressure{ch + 1}"] for ch in range(self.n)]
             for pw in pws:
                 problem = plausibility.pressure_problem(pm, pw, self.limits)
                 if problem is not None:
@@ -409,11 +408,11 @@ class CalibrateNode(Node):
     # -- sending
 
     def _send_frames(self, t_s: float) -> None:
-        ma = min(max(self.command_mA, 0.0), self._i_max_ma)
+        amps = max(self.command_mA, 0.0) * MA  # SI on the way out; above the DBC's range it is sent saturated
         for name, channels in frame_channels(self.n, "ValveCommandA", "ValveCommandB"):
             sig: dict[str, float] = {}
             for ch in channels:
-                sig[f"CoilCurrentCmd{ch}"] = ma
+                sig[f"CoilCurrentCmd{ch}"] = amps
                 sig[f"ValveMode{ch}"] = self.mode
                 sig[f"PwmDuty{ch}"] = 0
             self.send(name, sig, t_s)

@@ -14,6 +14,7 @@ from typing import Any
 
 import can
 
+from core.units import MPA
 from hil.run.faults import BUS_KINDS, FRAME_KINDS, INSERT_KINDS, Fault, InjectionLog
 from hil.wire import e2e
 
@@ -296,8 +297,10 @@ class FaultBus(can.BusABC):
 class SensorFaults:
     """The plant's sensor hook (``PlantNode.sensor_hook``): stuck, bias, noise, drift on one reading.
 
-    Readings are ``[master, wheel1, ...]`` in MPa; channel 0 is the master sensor. Each fault acts during
-    ``[at, at + duration)`` (``duration`` 0: to the end of the run). Noise is seeded from the schedule's seed.
+    Readings are ``[master, wheel1, ...]`` in Pa (SI, as the plant reads them); channel 0 is the master sensor.
+    The schedule states values in MPa (``value``, ``sigma``, ``rate`` per second), converted here. Each
+    fault acts during ``[at, at + duration)`` (``duration`` 0: to the end of the run). Noise is seeded from
+    the schedule's seed.
     """
 
     def __init__(self, faults: list[tuple[int, Fault]], log: InjectionLog, seed: int = 0) -> None:
@@ -331,15 +334,15 @@ class SensorFaults:
                 a.started = True
                 a.extra["hold"] = v
                 self.log.add(t, "plant", f.kind, a.event, action="started", channel=f.channel,
-                             reading=round(v, 6), value=f.value, sigma=f.sigma, rate=f.rate)
+                             reading=round(v / MPA, 6), value=f.value, sigma=f.sigma, rate=f.rate)
             if f.kind == "sensor_stuck":
                 v = a.extra["hold"]
             elif f.kind == "sensor_bias":
-                v += f.value
+                v += f.value * MPA
             elif f.kind == "sensor_noise":
-                v += self._rng.gauss(0.0, f.sigma)
+                v += self._rng.gauss(0.0, f.sigma) * MPA
             elif f.kind == "sensor_drift":
-                v += f.rate * (t - f.at)
+                v += f.rate * MPA * (t - f.at)
             readings[f.channel] = v
             a.done += 1
         if spent:

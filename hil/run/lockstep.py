@@ -12,7 +12,7 @@ import can
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
     from hil.scenarios import Scenario
 from hil.run.outputs import merge_reports, node_report
-from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
+from hil.sim.kernel import Schedule, Step, simulate
 
 
 def run_lockstep(
@@ -44,8 +44,8 @@ def run_lockstep(
     schedule.validate(codec, channels=sc.channels)
     hub = SimHub()
     duration = sc.duration if duration is None else duration
-    ticks = int(round(duration / PLANT_PERIOD))
-    every = int(round(ECU_PERIOD / PLANT_PERIOD))
+    sched = Schedule.from_codec(codec)  # the periods of the DBC: PlantPressures' tick, ValveCommandA's period
+    ticks = sched.ticks(duration)
     wall = time.perf_counter()
     log = out_dir / "candump.log"
     fpath = out_dir / "faults.jsonl"
@@ -75,55 +75,50 @@ def run_lockstep(
     actions: dict[int, list[tuple[str, str, int]]] = {}
     for event, f in schedule.restarts():
         role = "ecu" if f.kind == "ecu_restart" else "plant"
-        k_kill = int(round(f.at / PLANT_PERIOD))
-        k_back = k_kill + max(1, int(round(f.down / PLANT_PERIOD)))
+        k_kill = sched.ticks(f.at)
+        k_back = k_kill + max(1, sched.ticks(f.down))
         actions.setdefault(k_kill, []).append(("kill", role, event))
         actions.setdefault(k_back, []).append(("start", role, event))
     reports: dict[str, list[dict[str, Any]]] = {"plant": [], "ecu": []}
     ticks_run = {"plant": 0, "ecu": 0}
     with hub.bus() as rbus:
-        plant: Any = new_plant()
-        ecu: Any = new_ecu()
+        nodes: dict[str, Any] = {"plant": new_plant(), "ecu": new_ecu()}
         writer = can.CanutilsLogWriter(str(log), channel="vcan0")
         recorder = RecorderNode(rbus, writer)
+
+        def events(k: int, t: float) -> None:  # scheduled process restarts: kill a node, or start a fresh one
+            for what, role, event in actions.get(k, ()):
+                kind = f"{role}_restart"
+                node = nodes[role]
+                if what == "kill":
+                    if node is None:
+                        continue
+                    reports[role].append(node_report(node))
+                    ticks_run[role] += node.ticks if role == "plant" else node.steps
+                    node.bus.shutdown()
+                    inj.add(t, role, kind, event, action="killed")
+                    nodes[role] = None
+                elif node is None:
+                    nodes[role] = new_plant(start_tick=k) if role == "plant" else new_ecu()
+                    inj.add(t, role, kind, event, action="restarted")
+
+        def stepper(role: str) -> Step:
+            def step(_: int, t: float) -> None:
+                node = nodes[role]
+                if node is not None:
+                    fb = fbuses[role]
+                    if fb is not None:
+                        fb.advance(t)
+                    node.step(t)
+            return step
+
         try:
-            for k in range(ticks):
-                t = k * PLANT_PERIOD
-                for what, role, event in actions.get(k, ()):
-                    kind = f"{role}_restart"
-                    if what == "kill":
-                        node = plant if role == "plant" else ecu
-                        if node is None:
-                            continue
-                        reports[role].append(node_report(node))
-                        ticks_run[role] += node.ticks if role == "plant" else node.steps
-                        node.bus.shutdown()
-                        inj.add(t, role, kind, event, action="killed")
-                        if role == "plant":
-                            plant = None
-                        else:
-                            ecu = None
-                    elif role == "plant" and plant is None:
-                        plant = new_plant(start_tick=k)
-                        inj.add(t, role, kind, event, action="restarted")
-                    elif role == "ecu" and ecu is None:
-                        ecu = new_ecu()
-                        inj.add(t, role, kind, event, action="restarted")
-                if ecu is not None and k % every == 0:  # the ECU sees the previous tick, its command acts now
-                    fb = fbuses["ecu"]
-                    if fb is not None:
-                        fb.advance(t)
-                    ecu.step(t)
-                if plant is not None:
-                    fb = fbuses["plant"]
-                    if fb is not None:
-                        fb.advance(t)
-                    plant.step(t)
-                recorder.drain()
+            simulate(sched, ticks, before=events, ecu=stepper("ecu"), plant=stepper("plant"),
+                     after=lambda k, t: recorder.drain())
         finally:
             writer.stop()
             inj.close()
-    for role, node in (("plant", plant), ("ecu", ecu)):
+    for role, node in nodes.items():
         if node is not None:
             reports[role].append(node_report(node))
             ticks_run[role] += node.ticks if role == "plant" else node.steps

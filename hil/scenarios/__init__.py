@@ -25,18 +25,19 @@ import difflib
 import importlib.resources
 import math
 import tomllib
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from hil.errors import ConfigError
+from hil.sim.scenario import Scenario
+from plant.params import TEMPERATURE_RANGE_C
 from plant.profiles import Profile
 
 __all__ = ["BUILTIN", "Scenario", "builtin_names", "load_scenario", "scenario", "tracking_master",
            "tracking_reference"]
 
 MPA = 1.0e6
-T_MIN_C, T_MAX_C = -40.0, 125.0  #: the plant's temperature range (plant.params.PlantConfig)
+T_MIN_C, T_MAX_C = TEMPERATURE_RANGE_C  #: the plant's temperature range
 MAX_CHANNELS = 4  #: the DBC carries demands, pressures and commands for four channels
 MAX_FILE_BYTES = 1024 * 1024  #: a scenario file is read only if it is a regular file of at most this size
 
@@ -50,33 +51,6 @@ _KEYS = {
     "demand_MPa": 'a list of [t_s, p_MPa] or [t_s, p_MPa, "smooth"] points',
 }
 _REQUIRED = ("duration_s", "valves", "master_MPa", "demand_MPa")
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """Everything the rig runs. Profiles in SI (Pa against seconds of scenario time)."""
-
-    name: str
-    valves: tuple[str, ...]
-    master: Profile
-    demand: Profile
-    duration: float
-    temperature_C: float = 20.0
-    seed: int = 0
-    description: str = ""
-    source: str = ""  #: the TOML file it came from ("" when built in Python)
-
-    @property
-    def reference(self) -> Profile:
-        """The demand, under the name the offline experiments (no CAN) use for it."""
-        return self.demand
-
-    @property
-    def channels(self) -> int:
-        return len(self.valves)
-
-    def with_(self, **changes: Any) -> Scenario:
-        return replace(self, **changes)
 
 
 def _builtin_dir() -> Path:

@@ -1,7 +1,8 @@
 """Lockstep runner: plant and ECU in one process, in simulated time, deterministic for a seed.
 
-Every plant tick (1 ms) the plant advances; every tenth tick the ECU reads the newest sensor values (those
-published at the end of the previous tick, as over CAN) and its command takes effect from that tick on.
+The kernel (:mod:`hil.sim.kernel`) with a direct link: every plant tick (1 ms) the plant advances; every tenth
+tick the control laws read the newest sensor values (those published at the end of the previous tick, as over
+CAN) and their commands take effect from that tick on.
 """
 
 from __future__ import annotations
@@ -11,14 +12,15 @@ from typing import Any
 
 import numpy as np
 
-from ecu import SAFE_COMMAND, Measurement, make_controller
+from ecu import ECU_PERIOD, SAFE_COMMAND, Measurement, make_controller
 from ecu.calibration import CalibrationTable
-from hil.scenarios import Scenario
+from hil.sim.kernel import Schedule, simulate
+from hil.sim.scenario import Scenario
 from plant.model import Plant
 from plant.params import PlantConfig, valve_preset
 from plant.profiles import Profile
 
-ECU_EVERY = 10  #: plant ticks per ECU period
+ECU_EVERY = round(ECU_PERIOD / PlantConfig.tick)  #: plant ticks per ECU period
 
 
 @dataclass
@@ -92,7 +94,8 @@ def run(
     if table is not None and controller != "smc" and controller != "pwm":
         kw["table"] = table
     ctrls = [make_controller(controller, **kw) for _ in range(n)]
-    ticks = int(round(sc.duration / plant.config.tick))
+    schedule = Schedule.of(plant.config.tick, ECU_PERIOD)
+    ticks = schedule.ticks(sc.duration)
     t = np.empty(ticks)
     pm = np.empty(ticks)
     pm_m = np.empty(ticks)
@@ -107,20 +110,21 @@ def run(
     comps: list[list[dict[str, float]]] = [[] for _ in range(n)]
     refs = [0.0] * n
     cmds = [SAFE_COMMAND] * n
-    out = plant.outputs
     reference: Profile = sc.reference
-    for k in range(ticks):
-        if k % ECU_EVERY == 0:
-            tk = k * plant.config.tick
-            t_ecu.append(tk)
-            r = reference.value(tk)
-            rr = reference.rate(tk)
-            for ch in range(n):
-                refs[ch] = r
-                cmds[ch] = ctrls[ch].step(Measurement(out.pm_meas, out.pw_meas[ch], r, out.temperature_meas, rr))
-                if keep_components:
-                    comps[ch].append(dict(ctrls[ch].components))
-            plant.apply(cmds)
+
+    def ecu_step(_: int, tk: float) -> None:  # the direct link: the law reads the plant's newest outputs
+        out = plant.outputs
+        t_ecu.append(tk)
+        r = reference.value(tk)
+        rr = reference.rate(tk)
+        for ch in range(n):
+            refs[ch] = r
+            cmds[ch] = ctrls[ch].step(Measurement(out.pm_meas, out.pw_meas[ch], r, out.temperature_meas, rr))
+            if keep_components:
+                comps[ch].append(dict(ctrls[ch].components))
+        plant.apply(cmds)
+
+    def plant_step(k: int, _: float) -> None:
         out = plant.step()
         t[k] = out.t
         pm[k] = out.pm
@@ -133,4 +137,6 @@ def run(
             cur[ch, k] = out.i[ch]
             icmd[ch, k] = cmds[ch].current
             duty[ch, k] = cmds[ch].duty
+
+    simulate(schedule, ticks, ecu=ecu_step, plant=plant_step)
     return RunResult(sc.name, controller, t, pm, pm_m, pw, pw_m, ref, x, cur, icmd, duty, np.array(t_ecu), comps)
