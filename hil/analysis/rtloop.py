@@ -30,7 +30,7 @@ def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
     plant = Plant(PlantConfig(valves=(VALVE1,)), ramp_to(3.0e6))
     plant.apply([ValveCommand.current_mode(0.15)])
     codec = Codec(load_database())
-    encode = codec.encode
+    encode = codec.encode_si  # as the rig's node sends it: SI in, the DBC's units and saturation out
     pressures_id = codec.frame_id("PlantPressures")
     message = can.Message
 
@@ -38,10 +38,10 @@ def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
         o = plant.step()
         data = encode(
             "PlantPressures",
-            {"MasterPressure": min(o.pm_meas * 1e-6, 10.2375), "WheelPressure1": min(o.pw_meas[0] * 1e-6, 10.23)},
+            {"MasterPressure": o.pm_meas, "WheelPressure1": o.pw_meas[0]},
             k % (e2e.COUNTER_MAX + 1),
         )
-        message(timestamp=k * 1e-3, arbitration_id=pressures_id, data=data, is_extended_id=False, check=False)
+        message(timestamp=k * PLANT_PERIOD, arbitration_id=pressures_id, data=data, is_extended_id=False, check=False)
 
     ticks = int(round(seconds / PLANT_PERIOD))
     loop = PeriodicLoop(PLANT_PERIOD, fifo=fifo, name="rt-bench")

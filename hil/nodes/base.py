@@ -31,6 +31,7 @@ Safe states:
 
 from __future__ import annotations
 
+import dataclasses
 from collections import deque
 from typing import Any
 
@@ -42,7 +43,8 @@ from hil.wire import e2e, plausibility
 from hil.wire.codec import Codec
 from hil.wire.e2e_receiver import E2EConfig, E2EReceiver, SmState, Status
 
-__all__ = ["SOAK_IDS", "TABLE_FREE_CONTROLLERS", "Node", "clamp", "ecu_side_reception", "frame_channels", "make_table"]
+__all__ = ["SOAK_IDS", "TABLE_FREE_CONTROLLERS", "Node", "clamp", "dbc_limits", "ecu_side_reception", "frame_channels",
+           "make_table"]
 
 
 TABLE_FREE_CONTROLLERS = frozenset({"smc", "pwm"})  #: controllers that take no calibration table
@@ -76,6 +78,15 @@ def clamp(v: float, lo: float, hi: float) -> float:
 def frame_channels(n: int, a: str, b: str) -> list[tuple[str, range]]:
     """The A frame carries channels 1-2, the B frame 3-4 (only when the plant has three or more)."""
     return [(name, range(first, min(first + 1, n) + 1)) for name, first in ((a, 1), (b, 3)) if first <= n]
+
+
+def dbc_limits(codec: Codec, limits: plausibility.Limits) -> plausibility.Limits:
+    """``limits`` with the ranges the DBC sets (the demand's, the coil-current command's) taken from ``codec``."""
+    return dataclasses.replace(
+        limits,
+        ref_max=min(limits.ref_max, codec.signal_range_si("BrakePressureDemand", "PressureDemand1")[1]),
+        i_max=min(limits.i_max, codec.signal_range_si("ValveCommandA", "CoilCurrentCmd1")[1]),
+    )
 
 
 def make_table() -> CalibrationTable:

@@ -24,6 +24,7 @@ from hil.nodes.base import (
     TABLE_FREE_CONTROLLERS,
     Node,
     clamp,
+    dbc_limits,
     ecu_side_reception,
     frame_channels,
 )
@@ -80,7 +81,7 @@ class EcuNode(Node):
         self._i_max = codec.signal_range_si("ValveCommandA", "CoilCurrentCmd1")[1]
         self.demand_period = self.cycle_of("BrakePressureDemand")  #: how far ahead BrakePressureDemandNext looks
         self.n = n
-        self.limits = limits
+        self.limits = dbc_limits(codec, limits)
         kw: dict[str, Any] = dict(params or {})
         if controller in TABLE_FREE_CONTROLLERS:
             tables: list[CalibrationTable | None] = [None] * n

@@ -23,7 +23,7 @@ import can
 
 from core.command import ValveCommand, ValveMode
 from hil.errors import ConfigError
-from hil.nodes.base import Node, frame_channels
+from hil.nodes.base import Node, dbc_limits, frame_channels
 from hil.scenarios import Scenario
 from hil.sim.lockstep import build_plant
 from hil.wire import plausibility
@@ -85,7 +85,7 @@ class PlantNode(Node):
         self.duration = duration
         self.plant = plant
         self.n = n
-        self.limits = limits
+        self.limits = dbc_limits(codec, limits)
         self.tick_s = self.plant.config.tick
         if start_tick > 0:
             # A restarted emulator: the hydraulics start at rest at the current instant (valves open, wheels at

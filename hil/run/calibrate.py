@@ -55,6 +55,7 @@ from hil.nodes.base import (
     STATE_RUN,
     STATE_SAFE,
     Node,
+    dbc_limits,
     ecu_side_reception,
     frame_channels,
 )
@@ -159,7 +160,7 @@ class CalibrateNode(Node):
         self.data_timeout_s = float(data_timeout_s)
         self.master_timeout_s = float(master_timeout_s)
         self.loss_periods = int(loss_periods)
-        self.limits = limits
+        self.limits = dbc_limits(codec, limits)
         self.progress = progress
         self._pp = self.receiver("PlantPressures")
         self.phase = "wait_data"  #: wait_data, wait_master, ramp, hold, stop, done

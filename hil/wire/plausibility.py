@@ -38,10 +38,12 @@ class Limits:
     p_min: float = -0.05e6  #: lowest plausible pressure reading [Pa] (the sensors clip at 0)
     p_max: float = 10.0e6  #: highest plausible reading [Pa]: the sensors' full scale (DBC raw max is 10.23 MPa)
     wheel_above_master: float = 0.5e6  #: a wheel pressure this far above the master is implausible [Pa]
-    ref_max: float = 10.2375e6  #: largest pressure reference [Pa] (the DBC's PressureRef range)
+    #: largest pressure reference [Pa]; a node sets it to its DBC's PressureDemand range (hil.nodes.base.dbc_limits)
+    ref_max: float = math.inf
     t_min_C: float = -40.0  #: ambient temperature range [degC]
     t_max_C: float = 150.0
-    i_max: float = 1.6383  #: largest coil-current command [A] (the DBC's CoilCurrentCmd range)
+    #: largest coil-current command [A]; a node sets it to its DBC's CoilCurrentCmd range
+    i_max: float = math.inf
 
 
 DEFAULT_LIMITS = Limits()
