@@ -310,9 +310,9 @@ def machine() -> dict[str, Any]:
 def measure(mode: str = "full", progress: Callable[[str], None] | None = None,
             breakdown: bool = False) -> dict[str, Any]:
     """Every figure of ``hil bench``; flat keys first, details under ``details``."""
+    from hil.analysis.buslatency import measure_latency
     from hil.analysis.machine import MachineWatch
     from hil.analysis.rtloop import RtChild
-    from hil.bus.latency import measure_latency
     from hil.nodes.base import make_table
     from hil.wire.busload import bus_load
     from hil.wire.codec import benchmark as codec_benchmark

@@ -57,6 +57,7 @@ import numpy as np
 from hil.analysis.machine import MachineWatch, percentiles
 from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
+from hil.run.protocol import ChildMessage, Kind
 from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, START_DELAY_S
 from hil.wire import e2e
 from hil.wire.codec import Codec, load_database
@@ -236,7 +237,7 @@ def _node_child(
                 bus = StampingBus(raw, {command_id}, {pressures_id}, answer_of=pressures_id)
                 node = EcuNode(bus, codec, sc.channels, controller, table=table)
                 period, offset, margin = ECU_PERIOD, ecu_offset_ns, ecu_margin_s
-            q.put(("ready", role, os.getpid(), None))
+            q.put(ChildMessage(Kind.READY, role, os.getpid(), None))
             while not go.wait(0.2):
                 if stop.is_set() or os.getppid() != parent:
                     return
@@ -256,9 +257,10 @@ def _node_child(
             )
             stamps = bus.export()
             stamps["steps"] = steps.tolist()
-            q.put(("done", role, os.getpid(), {"loop": stats, "stamps": stamps, "node": dict(node.stats)}))
-    except Exception as err:  # reported to the parent, which raises BusError
-        q.put(("error", role, os.getpid(), f"{type(err).__name__}: {err}"))
+            result = {"loop": stats, "stamps": stamps, "node": dict(node.stats)}
+            q.put(ChildMessage(Kind.DONE, role, os.getpid(), result))
+    except Exception as err:  # reported to the parent, which raises it again (hil.run.protocol)
+        q.put(ChildMessage.failed(role, os.getpid(), err))
 
 
 def _recorder_child(channel: str, path: str, q: Any, stop: Any) -> None:
@@ -272,16 +274,16 @@ def _recorder_child(channel: str, path: str, q: Any, stop: Any) -> None:
             writer = can.CanutilsLogWriter(path, channel="vcan0")
             rec = RecorderNode(bus, writer)
             try:
-                q.put(("ready", "recorder", os.getpid(), None))
+                q.put(ChildMessage(Kind.READY, "recorder", os.getpid(), None))
                 while not stop.is_set() and os.getppid() == parent:
                     rec.drain(0.05)
                 while rec.drain(0.2):
                     pass
             finally:
                 writer.stop()
-        q.put(("done", "recorder", os.getpid(), {"frames": rec.frames}))
+        q.put(ChildMessage(Kind.DONE, "recorder", os.getpid(), {"frames": rec.frames}))
     except Exception as err:
-        q.put(("error", "recorder", os.getpid(), f"{type(err).__name__}: {err}"))
+        q.put(ChildMessage.failed("recorder", os.getpid(), err))
 
 
 def e2e_latency(
@@ -304,8 +306,8 @@ def e2e_latency(
     parts in ms under ``samples``); the candump log goes to ``log_dir`` (a temporary folder by default,
     removed afterwards).
     """
-    from hil.bus.broker import serve_in_process
     from hil.nodes.base import TABLE_FREE_CONTROLLERS, make_table
+    from hil.run.children import serve_in_process
     from hil.scenarios import scenario
 
     sc = scenario(scenario_name)
@@ -331,20 +333,20 @@ def e2e_latency(
             if left <= 0:
                 raise BusError(f"e2e harness: timed out waiting for {', '.join(sorted(pending))} ({kind})")
             try:
-                what, role, _pid, payload = q.get(timeout=min(0.2, left))
+                msg: ChildMessage = q.get(timeout=min(0.2, left))
             except queue.Empty:
                 dead = [p for p in procs if p.exitcode not in (None, 0) and p.name in pending]
                 if dead:
                     raise BusError(f"e2e harness: {dead[0].name} exited with status {dead[0].exitcode}") from None
                 continue
-            if what == "error":
-                raise BusError(f"e2e harness: the {role} process failed: {payload}")
-            if what == "broker":
-                got["channel"] = payload
-            elif what in ("done", "broker-stats"):
-                got[role] = payload
-            if what == kind or (kind == "done" and what == "broker-stats"):
-                pending.discard(role)
+            if msg.kind == Kind.ERROR:
+                raise msg.payload.rebuild(f"e2e harness: the {msg.role} process failed")
+            if msg.kind == Kind.BROKER:
+                got["channel"] = msg.payload
+            elif msg.kind in (Kind.DONE, Kind.BROKER_STATS):
+                got[msg.role] = msg.payload
+            if msg.kind == kind or (kind == Kind.DONE and msg.kind == Kind.BROKER_STATS):
+                pending.discard(msg.role)
 
     def spawn(name: str, target: Any, *args: Any) -> None:
         old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # children start with SIGINT ignored

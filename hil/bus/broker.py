@@ -478,16 +478,3 @@ def thread_fifo(priority: int) -> bool:
         return False
     return True
 
-def serve_in_process(channel_out: Any, stop: Any, port: int = 0) -> None:
-    """Child-process target: serve a broker; put its channel on ``channel_out``, and its stats at the end.
-
-    Stops when the ``stop`` event is set or the parent process goes away (no orphan brokers).
-    """
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the bus goes down
-    parent = os.getppid()
-    broker = Broker(port=port)
-    channel_out.put(("broker", "broker", os.getpid(), broker.channel))
-    broker.serve_forever(lambda: stop.is_set() or os.getppid() != parent)
-    channel_out.put(("broker-stats", "broker", os.getpid(), dict(broker.stats)))

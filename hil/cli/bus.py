@@ -31,8 +31,8 @@ VCAN_COMMANDS = ("modprobe vcan", "ip link add dev vcan0 type vcan", "ip link se
 
 @term_as_interrupt
 def cmd_bus(args: argparse.Namespace) -> int:
+    from hil.analysis.buslatency import measure_latency
     from hil.bus.broker import Broker
-    from hil.bus.latency import measure_latency
 
     if args.latency:
         print(json.dumps(measure_latency(), indent=2))

@@ -10,9 +10,11 @@ from typing import TYPE_CHECKING, Any
 
 import can
 
+from hil.bus.broker import Broker
 from hil.errors import HilError
 from hil.run.buses import open_bus
 from hil.run.outputs import node_report
+from hil.run.protocol import ChildMessage, Kind
 from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
@@ -75,7 +77,7 @@ def node_main(
         period = PLANT_PERIOD if role == "plant" else ECU_PERIOD
         k0 = 0
         if activate is not None:
-            q.put(("standby", role, os.getpid(), None))
+            q.put(ChildMessage(Kind.STANDBY, role, os.getpid(), None))
             while not activate.wait(0.05):
                 if stop.is_set() or orphaned(parent):
                     return
@@ -93,12 +95,12 @@ def node_main(
                 node = EcuNode(bus, codec, sc.channels, controller, table=table, params=opts.params)
             node.soak = opts.soak
             if activate is None:
-                q.put(("ready", role, os.getpid(), None))
+                q.put(ChildMessage(Kind.READY, role, os.getpid(), None))
                 while not go.wait(0.2):
                     if stop.is_set() or orphaned(parent):
                         return
             else:
-                q.put(("restarted", role, os.getpid(), k0))
+                q.put(ChildMessage(Kind.RESTARTED, role, os.getpid(), k0))
             start = int(start_ns.value)
             node.epoch = time.time() - (time.perf_counter_ns() - start) * 1e-9
             inj.epoch = node.epoch
@@ -131,11 +133,11 @@ def node_main(
             stats["report"] = node_report(node)
             if fbus is not None:
                 stats["injected"] = dict(fbus.stats)
-            q.put(("done", role, os.getpid(), stats))
+            q.put(ChildMessage(Kind.DONE, role, os.getpid(), stats))
     except HilError as err:
-        q.put(("error", role, os.getpid(), str(err)))
+        q.put(ChildMessage.failed(role, os.getpid(), err))  # its class crosses with it (hil.run.protocol)
     except Exception as err:  # report, do not hang the runner
-        q.put(("error", role, os.getpid(), f"{type(err).__name__}: {err}"))
+        q.put(ChildMessage.failed(role, os.getpid(), err))
 
 
 FLUSH_EVERY_S = 0.2  #: the recorder pushes its log to the file at least this often
@@ -159,7 +161,7 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
             writer = can.CanutilsLogWriter(log_path, channel="vcan0")
             rec = RecorderNode(bus, writer, (checker,) if checker is not None else ())
             try:
-                q.put(("ready", "recorder", os.getpid(), None))
+                q.put(ChildMessage(Kind.READY, "recorder", os.getpid(), None))
                 flushed = time.monotonic()
                 while not stop.is_set() and not orphaned(parent):
                     rec.drain(0.05)
@@ -176,8 +178,23 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
         result: dict[str, Any] = {"frames": rec.frames}
         if checker is not None:
             result["sequence"] = checker.result()
-        q.put(("done", "recorder", os.getpid(), result))
+        q.put(ChildMessage(Kind.DONE, "recorder", os.getpid(), result))
     except HilError as err:
-        q.put(("error", "recorder", os.getpid(), str(err)))
+        q.put(ChildMessage.failed("recorder", os.getpid(), err))
     except Exception as err:
-        q.put(("error", "recorder", os.getpid(), f"{type(err).__name__}: {err}"))
+        q.put(ChildMessage.failed("recorder", os.getpid(), err))
+
+
+def serve_in_process(channel_out: Any, stop: Any, port: int = 0) -> None:
+    """Child-process target: serve a broker; put its channel on ``channel_out``, and its stats at the end.
+
+    Stops when the ``stop`` event is set or the parent process goes away (no orphan brokers).
+    """
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the bus goes down
+    parent = os.getppid()
+    broker = Broker(port=port)
+    channel_out.put(ChildMessage(Kind.BROKER, "broker", os.getpid(), broker.channel))
+    broker.serve_forever(lambda: stop.is_set() or os.getppid() != parent)
+    channel_out.put(ChildMessage(Kind.BROKER_STATS, "broker", os.getpid(), dict(broker.stats)))

@@ -13,11 +13,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from hil.bus.broker import serve_in_process
 from hil.errors import BusError, HilError
 from hil.run.buses import BusSpec
-from hil.run.children import RunOptions, node_main, recorder_main
+from hil.run.children import RunOptions, node_main, recorder_main, serve_in_process
 from hil.run.outputs import merge_fault_logs, merge_reports, read_fault_log
+from hil.run.protocol import ChildMessage, Kind
 from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, READY_TIMEOUT_S, START_DELAY_S
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
@@ -131,7 +131,7 @@ def run_realtime(
             if left <= 0:
                 raise BusError(f"timed out waiting for {', '.join(sorted(pending))} to be {kind}")
             try:
-                what, role, pid, payload = q.get(timeout=min(0.2, left))
+                msg: ChildMessage = q.get(timeout=min(0.2, left))
             except queue.Empty:
                 dead = [p for p in procs if p.exitcode is not None and p.name in pending]
                 if dead:
@@ -139,26 +139,27 @@ def run_realtime(
                         f"{dead[0].name} exited with status {dead[0].exitcode} before being {kind}"
                     )
                 continue
-            handle(what, role, pid, payload)
-            if what == kind or (kind == "done" and what == "broker-stats"):
-                pending.discard(role if what != "broker-stats" else "broker")
+            handle(msg)
+            if msg.kind == kind or (kind == Kind.DONE and msg.kind == Kind.BROKER_STATS):
+                pending.discard(msg.role if msg.kind != Kind.BROKER_STATS else "broker")
 
     standby_count = [0]
 
-    def handle(what: str, role: str, pid: int, payload: Any) -> None:
-        if what == "standby":
+    def handle(msg: ChildMessage) -> None:
+        role, payload = msg.role, msg.payload
+        if msg.kind == Kind.STANDBY:
             standby_count[0] += 1
-        if what == "error":
-            errors.append(f"{role}: {payload}")
-            raise BusError(f"the {role} process failed: {payload}")
-        if what in ("ready", "broker", "restarted"):
-            pids[role] = pid
-            if what == "broker":
+        if msg.kind == Kind.ERROR:
+            errors.append(f"{role}: {payload.message}")
+            raise payload.rebuild(f"the {role} process failed")  # the child's error class, e.g. ConfigError
+        if msg.kind in (Kind.READY, Kind.BROKER, Kind.RESTARTED):
+            pids[role] = msg.pid
+            if msg.kind == Kind.BROKER:
                 bus_kw["channel"] = payload
                 bus_info["channel"] = payload
-        elif what == "done":
+        elif msg.kind == Kind.DONE:
             results[role] = payload
-        elif what == "broker-stats":
+        elif msg.kind == Kind.BROKER_STATS:
             bus_info["broker"] = payload
 
     def spawn(name: str, target: Any, *args: Any) -> Any:
@@ -204,7 +205,7 @@ def run_realtime(
                 if time.monotonic() > deadline:
                     raise BusError("timed out waiting for the standby node processes")
                 try:
-                    handle(*q.get(timeout=0.2))
+                    handle(q.get(timeout=0.2))
                 except queue.Empty:
                     continue
             time.sleep(0.05)  # let the broker register the last connection before frames flow

@@ -11,9 +11,9 @@ import can
 import can.interfaces
 import can.util
 
-from hil.bus.broker import serve_in_process
 from hil.bus.record import INTERFACE
 from hil.errors import BusError
+from hil.run.children import serve_in_process
 
 
 def _latency_sender(channel: str, rate_hz: float, count: int, ready: Any) -> None:
@@ -49,7 +49,7 @@ def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int =
     broker.start()
     sender = None
     try:
-        _, _, _, channel = info.get(timeout=20.0)
+        channel = info.get(timeout=20.0).payload  # a ChildMessage of kind broker
         count = int(rate_hz * seconds) + warmup
         lat: list[int] = []
         with can.Bus(interface=INTERFACE, channel=channel) as bus:

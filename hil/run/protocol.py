@@ -1,0 +1,73 @@
+"""The messages a run's child processes send their runner, typed; errors keep their class across the process.
+
+Every child (broker, recorder, plant, ECU, standby nodes) reports on one multiprocessing queue with
+:class:`ChildMessage`: who (``role``, ``pid``), what (:class:`Kind`) and a payload whose meaning the kind
+fixes. A child that fails sends :meth:`ChildMessage.failed`: its exception as a :class:`ChildError`, from which
+the runner rebuilds an exception of the same class (a ConfigError stays a ConfigError: the user sees the same
+one-line fix and exit status as if it had happened in the runner). Only the project's own error classes are
+rebuilt; anything else arrives as a :class:`~hil.errors.BusError` naming its type.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from hil.errors import BusError, HilError
+
+__all__ = ["ChildError", "ChildMessage", "Kind"]
+
+
+class Kind(StrEnum):
+    """What a child says; the payload each kind carries."""
+
+    BROKER = "broker"  #: the local bus is up; payload: its channel string
+    BROKER_STATS = "broker-stats"  #: the broker stopped; payload: its stats (dict)
+    READY = "ready"  #: connected and initialised; payload: None
+    STANDBY = "standby"  #: a replacement node is initialised and waits; payload: None
+    RESTARTED = "restarted"  #: a replacement node took over; payload: its first tick (int)
+    DONE = "done"  #: finished; payload: the child's results (dict)
+    ERROR = "error"  #: failed; payload: a ChildError
+
+
+@dataclass(frozen=True)
+class ChildError:
+    """A child's exception in a form that crosses processes: its class (module and name) and message."""
+
+    module: str
+    name: str
+    message: str
+
+    @classmethod
+    def of(cls, err: BaseException) -> ChildError:
+        return cls(type(err).__module__, type(err).__qualname__, str(err))
+
+    def rebuild(self, context: str) -> HilError:
+        """An exception of the child's class, message prefixed with ``context``, when the class is one of the
+        project's (a :class:`HilError` taking a message); otherwise a :class:`BusError` naming the type."""
+        text = f"{context}: {self.message}"
+        if self.module.split(".")[0] in ("core", "hil"):
+            try:
+                cls = getattr(importlib.import_module(self.module), self.name)
+                if isinstance(cls, type) and issubclass(cls, HilError):
+                    return cls(text)
+            except (ImportError, AttributeError, TypeError):
+                pass
+            return BusError(text)
+        return BusError(f"{context}: {self.name}: {self.message}")
+
+
+@dataclass(frozen=True)
+class ChildMessage:
+    """One report from a child to its runner."""
+
+    kind: Kind
+    role: str
+    pid: int
+    payload: Any = None
+
+    @classmethod
+    def failed(cls, role: str, pid: int, err: BaseException) -> ChildMessage:
+        return cls(Kind.ERROR, role, pid, ChildError.of(err))
