@@ -54,6 +54,7 @@ RUN python3 -m pip install --no-cache-dir -r /tmp/requirements.txt && rm /tmp/re
 
 # The package itself, non-editable; its dependencies are already satisfied.
 COPY pyproject.toml README.md ./
+COPY core ./core
 COPY hil ./hil
 COPY ecu ./ecu
 COPY plant ./plant
