@@ -42,7 +42,6 @@ import argparse
 import json
 import multiprocessing
 import os
-import queue
 import signal
 import sys
 import tempfile
@@ -57,7 +56,7 @@ import numpy as np
 from hil.analysis.machine import MachineWatch, percentiles
 from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
-from hil.run.protocol import ChildMessage, Kind
+from hil.run.protocol import ChildMessage, Kind, wait_for
 from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, START_DELAY_S
 from hil.wire import e2e
 from hil.wire.codec import Codec, load_database
@@ -325,28 +324,16 @@ def e2e_latency(
         log_dir = Path(tmp.name)
     log_dir.mkdir(parents=True, exist_ok=True)
 
+    def on_message(msg: ChildMessage) -> None:
+        if msg.kind == Kind.ERROR:
+            raise msg.payload.rebuild(f"e2e harness: the {msg.role} process failed")
+        if msg.kind == Kind.BROKER:
+            got["channel"] = msg.payload
+        elif msg.kind in (Kind.DONE, Kind.BROKER_STATS):
+            got[msg.role] = msg.payload
+
     def wait(kind: str, roles: set[str], timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        pending = set(roles)
-        while pending:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise BusError(f"e2e harness: timed out waiting for {', '.join(sorted(pending))} ({kind})")
-            try:
-                msg: ChildMessage = q.get(timeout=min(0.2, left))
-            except queue.Empty:
-                dead = [p for p in procs if p.exitcode not in (None, 0) and p.name in pending]
-                if dead:
-                    raise BusError(f"e2e harness: {dead[0].name} exited with status {dead[0].exitcode}") from None
-                continue
-            if msg.kind == Kind.ERROR:
-                raise msg.payload.rebuild(f"e2e harness: the {msg.role} process failed")
-            if msg.kind == Kind.BROKER:
-                got["channel"] = msg.payload
-            elif msg.kind in (Kind.DONE, Kind.BROKER_STATS):
-                got[msg.role] = msg.payload
-            if msg.kind == kind or (kind == Kind.DONE and msg.kind == Kind.BROKER_STATS):
-                pending.discard(msg.role)
+        wait_for(q, procs, Kind(kind), roles, timeout, on_message, "e2e harness: ")
 
     def spawn(name: str, target: Any, *args: Any) -> None:
         old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # children start with SIGINT ignored

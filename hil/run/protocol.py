@@ -11,13 +11,16 @@ rebuilt; anything else arrives as a :class:`~hil.errors.BusError` naming its typ
 from __future__ import annotations
 
 import importlib
+import queue
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
 from hil.errors import BusError, HilError
 
-__all__ = ["ChildError", "ChildMessage", "Kind"]
+__all__ = ["ChildError", "ChildMessage", "Kind", "wait_for"]
 
 
 class Kind(StrEnum):
@@ -71,3 +74,30 @@ class ChildMessage:
     @classmethod
     def failed(cls, role: str, pid: int, err: BaseException) -> ChildMessage:
         return cls(Kind.ERROR, role, pid, ChildError.of(err))
+
+
+def wait_for(q: Any, procs: Sequence[Any], kind: Kind, roles: set[str], timeout: float,
+             on_message: Callable[[ChildMessage], None], label: str = "") -> None:
+    """Take messages off ``q`` until every one of ``roles`` has sent ``kind`` (the broker's stats count as its
+    ``done``), handing each to ``on_message`` first (which may raise, e.g. on an error message).
+
+    :class:`BusError` when ``timeout`` seconds pass first, or when a process still awaited (by ``name``) has
+    exited without saying so: a child that died is never waited for to the end of the timeout.
+    """
+    deadline = time.monotonic() + timeout
+    pending = set(roles)
+    while pending:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise BusError(f"{label}timed out waiting for {', '.join(sorted(pending))} to be {kind}")
+        try:
+            msg: ChildMessage = q.get(timeout=min(0.2, left))
+        except queue.Empty:
+            dead = [p for p in procs if p.exitcode is not None and p.name in pending]
+            if dead:
+                raise BusError(f"{label}{dead[0].name} exited with status {dead[0].exitcode} before being {kind}"
+                               ) from None
+            continue
+        on_message(msg)
+        if msg.kind == kind or (kind == Kind.DONE and msg.kind == Kind.BROKER_STATS):
+            pending.discard("broker" if msg.kind == Kind.BROKER_STATS else msg.role)

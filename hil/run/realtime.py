@@ -18,6 +18,7 @@ from hil.run.buses import BusSpec
 from hil.run.children import RunOptions, node_main, recorder_main, serve_in_process
 from hil.run.outputs import merge_fault_logs, merge_reports, read_fault_log
 from hil.run.protocol import ChildMessage, Kind
+from hil.run.protocol import wait_for as protocol_wait_for
 from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, READY_TIMEOUT_S, START_DELAY_S
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
@@ -124,24 +125,7 @@ def run_realtime(
     problems: list[str] = []  #: what went wrong with the run's processes (the verdict reads it)
 
     def wait_for(kind: str, roles: set[str], timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        pending = set(roles)
-        while pending:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise BusError(f"timed out waiting for {', '.join(sorted(pending))} to be {kind}")
-            try:
-                msg: ChildMessage = q.get(timeout=min(0.2, left))
-            except queue.Empty:
-                dead = [p for p in procs if p.exitcode is not None and p.name in pending]
-                if dead:
-                    raise BusError(  # noqa: B904 - the empty queue is not the cause
-                        f"{dead[0].name} exited with status {dead[0].exitcode} before being {kind}"
-                    )
-                continue
-            handle(msg)
-            if msg.kind == kind or (kind == Kind.DONE and msg.kind == Kind.BROKER_STATS):
-                pending.discard(msg.role if msg.kind != Kind.BROKER_STATS else "broker")
+        protocol_wait_for(q, procs, Kind(kind), roles, timeout, handle)
 
     standby_count = [0]
 
