@@ -6,11 +6,18 @@ laws below evaluate S in MPa and convert at the edge.
 
 `smc-lpd-printed` is eq (29) exactly as printed:
     i = (A/Ki) (lambda^-1 dpref/dt - lambda^-1 dpw/dt + pm - pw + Ks(x0+xm)/A) + k S
-`smc-lpd` (the default) differs in one place, the sign of the derivative bracket. On this plant more
-current means a larger drop and a lower pw; deriving dS/dt = 0 from eq (22) with that direction gives
-lambda^-1 (dpw/dt - dpref/dt): the printed bracket feeds a rising pw back as *less* current, i.e. a
-negative derivative gain, which amplifies the 100 Hz finite difference of the measured pressure. The
-derivation and the measurements of both variants are in docs/model.md ("Eq (29)").
+`smc-lpd` (the default) is eq (29) with these changes, each measured in docs/model.md ("Eq (29)"):
+
+* the sign of the derivative bracket (``derivative_sign = -1``): on this plant more current means a larger
+  drop and a lower pw, and deriving dS/dt = 0 from eq (22) with that direction gives
+  lambda^-1 (dpw/dt - dpref/dt); the printed sign feeds a rising pw back as *less* current. With the tuned
+  gains below the bracket is then switched off altogether (``d_gain = 0``): the 100 Hz finite difference of
+  the measured pressure only adds noise;
+* the feed-forward holds the drop pm - pw_ref wanted, not pm - pw (``ff_ref = 1``), a period ahead while pm
+  moves (``lead_s = 0.015``);
+* lambda = 200 1/s and k = 0.02 A/MPa instead of the paper's 3 and 0.1;
+* no integration while pw cannot rise (``rise_thr_MPa``, ``rise_window``): an inlet valve cannot lower pw,
+  so overshoot is not wound into the surface.
 """
 
 from __future__ import annotations

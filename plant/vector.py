@@ -34,11 +34,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from plant.driver import on_voltage_array
+from core.command import ValveMode
+from plant.driver import on_voltage_array, pwm_on_ticks_array
 from plant.hydraulics import ChannelConstants
 from plant.params import PlantConfig, ValveParams, WheelParams
+from plant.profiles import Profile
 
-__all__ = ["VectorChannels"]
+__all__ = ["VectorChannels", "VectorPlant"]
 
 Coef = float | np.ndarray
 
@@ -249,3 +251,46 @@ class VectorChannels:
         np.divide(dpc, r, out=dpc)
         np.multiply(dpc, self._cv_h, out=dpc)
         np.subtract(hdpw, dpc, out=hdpw)
+
+
+class VectorPlant:
+    """N channels driven the way :class:`plant.model.Plant` is: a master-pressure profile evaluated at the
+    plant's own tick count, commands latched by :meth:`apply`, one tick per :meth:`step`, the coil driver of
+    :mod:`plant.driver` (PWM at tick resolution, on for the first round(duty * period) ticks of each period).
+
+    Commands come as arrays (one element per channel) of what a :class:`~core.command.ValveCommand` holds.
+    """
+
+    def __init__(self, channels: VectorChannels, master: Profile, pwm_period_ticks: int | None = None) -> None:
+        self.channels = channels
+        self.master = master
+        self.n = channels.n
+        self.tick = channels.tick
+        self.pwm_period = PlantConfig.pwm_period_ticks if pwm_period_ticks is None else int(pwm_period_ticks)
+        self.ticks = 0
+        self.pm = master.value(0.0)  #: master pressure at the end of the last tick [Pa]
+        self._drive = np.zeros(self.n)
+        self._on_ticks = np.zeros(self.n)
+        self._volt = np.zeros(self.n)
+        self._pwm = False
+        self._latched = True
+
+    def apply(self, mode: np.ndarray, current: np.ndarray, duty: np.ndarray) -> None:
+        """Latch commands (ValveMode values, coil currents [A], PWM duties 0..1); they hold until the next."""
+        self._drive = self.channels.driver_voltage(current)
+        self._on_ticks = np.where(mode == ValveMode.CURRENT, self.pwm_period,
+                                  np.where(mode == ValveMode.PWM, pwm_on_ticks_array(duty, self.pwm_period), 0))
+        self._pwm = bool(np.any(mode == ValveMode.PWM))
+        self._latched = True
+
+    def step(self) -> None:
+        """Advance one tick."""
+        t = self.ticks * self.tick
+        phase = self.ticks % self.pwm_period
+        if self._latched or (phase and self._pwm):
+            self._volt = np.where(phase < self._on_ticks, self._drive, 0.0)
+            self._latched = False
+        pm_b = self.master.value(t + self.tick)
+        self.channels.step(self.master.value(t), pm_b, self._volt)
+        self.pm = pm_b
+        self.ticks += 1

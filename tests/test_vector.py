@@ -93,3 +93,33 @@ def test_uniform_and_mixed_parameters_agree() -> None:
 
 def test_default_substeps_are_the_plants() -> None:
     assert VectorChannels([valve_preset("valve1")]).substeps == PlantConfig().substeps
+
+
+@pytest.mark.parametrize("seed", [2, 5])
+def test_vector_plant_takes_commands_as_the_scalar_plant_does(seed: int) -> None:
+    """VectorPlant and Plant fed the same commands (current, PWM, off; changing every 10 ms) from the same master
+    profile: the driver (plant.driver) and the master's evaluation are shared, so the wheel pressures match."""
+    from plant.vector import VectorPlant
+
+    n = 6
+    valves, temps = draw_valves(n, seed)
+    master = Profile.from_points([(0.0, 0.0), (0.3, 4.0 * MPA), (0.6, 4.0 * MPA)])
+    rng = np.random.default_rng(seed)
+    vec = VectorPlant(VectorChannels(valves, temperature_C=temps), master)
+    scalars = [Plant(PlantConfig(valves=(v,), temperature_C=float(t)), master) for v, t in zip(valves, temps)]
+    worst = 0.0
+    pwm_seen = False
+    for k in range(600):
+        if k % 10 == 0:
+            mode = rng.choice([ValveMode.OFF, ValveMode.CURRENT, ValveMode.PWM], n)
+            cur, duty = rng.uniform(0.05, 0.3, n), rng.uniform(0.0, 1.0, n)
+            pwm_seen |= bool(np.any(mode == ValveMode.PWM))
+            vec.apply(mode, cur, duty)
+            for p, m, c, d in zip(scalars, mode, cur, duty):
+                p.apply([ValveCommand(ValveMode(int(m)), float(c), float(d))])
+        vec.step()
+        for p in scalars:
+            p.step()
+        assert vec.pm == scalars[0].outputs.pm
+        worst = max(worst, float(np.max(np.abs(vec.channels.pw - [p.states[0].pw for p in scalars]))))
+    assert pwm_seen and worst < 1e-3  # Pa

@@ -27,10 +27,9 @@ from hil.errors import ConfigError
 from hil.scenarios import scenario
 from hil.sim.experiments import calibrate
 from hil.sim.kernel import Schedule, simulate
-from plant.driver import pwm_on_ticks_array
 from plant.params import VALVE1, PlantConfig, SensorParams, ValveParams
 from plant.sensors import PressureSensor
-from plant.vector import VectorChannels
+from plant.vector import VectorChannels, VectorPlant
 
 MPA = 1.0e6
 TICK = PlantConfig.tick  #: the vectorised plant's tick [s] (VectorChannels' default)
@@ -109,11 +108,9 @@ def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str
     ctrls = [make_controller(controller, **kw) for _ in range(n)]
     sched = Schedule.of(ch.tick, ECU_PERIOD)
     every = sched.every
-    pwm_period = PlantConfig.pwm_period_ticks
+    plant = VectorPlant(ch, sc.master)  # driven as the scalar Plant is: commands latched, the plant's driver
     sensor = PressureSensor.of(sp)
-    master = sc.master
-    st: dict[str, Any] = {"on_ticks": np.zeros(n), "drive": np.zeros(n), "volt": np.zeros(n), "pwm_any": False,
-                          "pm_meas": [0.0] * n, "pw_meas": np.zeros(n), "err2": np.zeros(n), "count": 0}
+    st: dict[str, Any] = {"pm_meas": [0.0] * n, "pw_meas": np.zeros(n), "err2": np.zeros(n), "count": 0}
     temps_f = [float(t) for t in temps]
     mode = np.zeros(n, dtype=int)
     cur = np.zeros(n)
@@ -129,23 +126,15 @@ def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str
         for c_j, c in enumerate(ctrls):
             cmd = c.step(Measurement(pm_meas[c_j], pw_list[c_j], ref, temps_f[c_j], ref_rate))
             mode[c_j], cur[c_j], duty[c_j] = cmd.mode, cmd.current, cmd.duty
-        st["drive"] = ch.driver_voltage(cur)
-        # the plant's driver (plant.driver): on for the whole period in current mode, PWM at tick resolution
-        st["on_ticks"] = np.where(mode == 1, pwm_period, np.where(mode == 2, pwm_on_ticks_array(duty, pwm_period), 0))
-        st["pwm_any"] = bool(np.any(mode == 2))
-        st["volt"] = np.where(st["on_ticks"] > 0, st["drive"], 0.0)
+        plant.apply(mode, cur, duty)
         if progress is not None:
             progress(every)
 
     def plant_step(k: int, t: float) -> None:
-        phase = k % every
-        if phase and st["pwm_any"]:
-            st["volt"] = np.where(phase % pwm_period < st["on_ticks"], st["drive"], 0.0)
-        pm_b = master.value(t + sched.tick)
-        ch.step(master.value(t), pm_b, st["volt"])
-        if phase == every - 1:  # what the ECU reads at the next tick: the plant's sensors (plant.sensors)
+        plant.step()
+        if k % every == every - 1:  # what the ECU reads at the next tick: the plant's sensors (plant.sensors)
             noise = rng.standard_normal((2, n))
-            q = sensor.read_array(np.stack([np.full(n, pm_b), ch.pw]), offsets, noise)
+            q = sensor.read_array(np.stack([np.full(n, plant.pm), ch.pw]), offsets, noise)
             st["pm_meas"], st["pw_meas"] = q[0].tolist(), q[1]
 
     simulate(sched, sched.ticks(duration), ecu=ecu_step, plant=plant_step)
