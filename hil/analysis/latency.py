@@ -57,7 +57,8 @@ from hil.analysis.machine import MachineWatch, percentiles
 from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
 from hil.run.protocol import ChildMessage, Kind, wait_for
-from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, START_DELAY_S
+from hil.run.settings import START_DELAY_S
+from hil.sim.kernel import Schedule
 from hil.wire import e2e
 from hil.wire.codec import Codec, load_database
 
@@ -231,11 +232,11 @@ def _node_child(
             if role == "plant":
                 bus = StampingBus(raw, {pressures_id}, {command_id})
                 node = PlantNode(bus, codec, sc)
-                period, offset, margin = PLANT_PERIOD, 0, None
+                period, offset, margin = Schedule.from_codec(codec).tick, 0, None
             else:
                 bus = StampingBus(raw, {command_id}, {pressures_id}, answer_of=pressures_id)
                 node = EcuNode(bus, codec, sc.channels, controller, table=table)
-                period, offset, margin = ECU_PERIOD, ecu_offset_ns, ecu_margin_s
+                period, offset, margin = Schedule.from_codec(codec).ecu_period, ecu_offset_ns, ecu_margin_s
             q.put(ChildMessage(Kind.READY, role, os.getpid(), None))
             while not go.wait(0.2):
                 if stop.is_set() or os.getppid() != parent:

@@ -15,7 +15,6 @@ import numpy as np
 
 from hil.analysis.machine import MachineWatch, percentiles
 from hil.errors import BusError
-from hil.run.settings import PLANT_PERIOD
 from hil.wire import e2e
 
 START_DELAY_NS = 50_000_000  #: from rt_loop's start to its first deadline
@@ -24,6 +23,7 @@ def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
     """Run the 1 kHz loop in this process for ``seconds`` with the work item above; figures in us."""
     from hil.run.rt import PeriodicLoop
     from hil.sim.experiments import ramp_to
+    from hil.sim.kernel import Schedule
     from hil.wire.codec import Codec, load_database
     from plant import VALVE1, Plant, PlantConfig, ValveCommand
 
@@ -32,6 +32,7 @@ def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
     codec = Codec(load_database())
     encode = codec.encode_si  # as the rig's node sends it: SI in, the DBC's units and saturation out
     pressures_id = codec.frame_id("PlantPressures")
+    tick = Schedule.from_codec(codec).tick  # the plant's tick: PlantPressures' cycle in the DBC
     message = can.Message
 
     def work(k: int, _t: float) -> None:
@@ -41,10 +42,10 @@ def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
             {"MasterPressure": o.pm_meas, "WheelPressure1": o.pw_meas[0]},
             k % (e2e.COUNTER_MAX + 1),
         )
-        message(timestamp=k * PLANT_PERIOD, arbitration_id=pressures_id, data=data, is_extended_id=False, check=False)
+        message(timestamp=k * tick, arbitration_id=pressures_id, data=data, is_extended_id=False, check=False)
 
-    ticks = int(round(seconds / PLANT_PERIOD))
-    loop = PeriodicLoop(PLANT_PERIOD, fifo=fifo, name="rt-bench")
+    ticks = int(round(seconds / tick))
+    loop = PeriodicLoop(tick, fifo=fifo, name="rt-bench")
     # the first deadline a little ahead, as hil run's nodes get theirs: the loop's own set-up (scheduler
     # switch, a full garbage collection) is not part of the figures
     stats = loop.run(work, ticks=ticks, start_ns=time.perf_counter_ns() + START_DELAY_NS)

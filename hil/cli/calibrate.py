@@ -89,7 +89,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from hil.run.buses import open_bus
     from hil.run.realtime import sigterm_as_interrupt
     from hil.run.rt import PeriodicLoop
-    from hil.run.settings import ECU_PERIOD
     from hil.wire.codec import load_database
 
     out = _check_out(args.out)
@@ -109,19 +108,19 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         say(f"{args.channels} channel(s), currents {', '.join(f'{c:g}' for c in node.currents_mA)} mA; on "
             f"{spec.describe()}; acting as the ECU (no other ECU may run); Ctrl-C aborts (nothing is written)")
         node.epoch = time.time()
-        loop = PeriodicLoop(ECU_PERIOD, name="calibrate")
+        loop = PeriodicLoop(node.period, name="calibrate")
         try:
             loop.run(lambda k, t: node.step(t))
         except KeyboardInterrupt:
             if node.phase not in ("stop", "done") or node.error is not None:
                 node.abort(node.t, CalibrationAborted(
-                    f"interrupted at {node._where() if node.phase != 'wait_data' else 'the start'}"))
+                    f"interrupted at {node.where() if node.phase != 'wait_data' else 'the start'}"))
             t = node.t
             try:  # the off commands, so the valves are not left energised until the plant's timeout
                 while node.phase != "done":
-                    t += ECU_PERIOD
+                    t += node.period
                     node.step(t)
-                    time.sleep(ECU_PERIOD)
+                    time.sleep(node.period)
             except KeyboardInterrupt:
                 pass
         if node.error is not None:

@@ -55,7 +55,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
     from hil.nodes import EcuNode
     from hil.run.buses import open_bus
     from hil.run.rt import PeriodicLoop
-    from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
+    from hil.sim.kernel import Schedule
     from hil.wire.codec import Codec, load_database
 
     node: Any
@@ -89,13 +89,13 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             node = PlantNode(bus, codec, sc, start=args.start, duration=duration)
             if faults is not None and faults.sensor():
                 node.sensor_hook = SensorFaults(faults.sensor(), inj, faults.seed)
-            period = PLANT_PERIOD
+            period = Schedule.from_codec(codec).tick
             what = (f"rig: scenario {sc.name!r} ({sc.channels} channel(s), {duration:g} s"
                     f"{', starts when the ECU is on the bus' if args.start == 'ecu' else ''})")
         else:
             node = EcuNode(bus, codec, args.channels, controllers[0], table=table, table_source=table_source,
                            params=params)
-            period = ECU_PERIOD
+            period = Schedule.from_codec(codec).ecu_period
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
         node.epoch = time.time()
         inj.epoch = node.epoch

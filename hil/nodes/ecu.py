@@ -9,7 +9,7 @@ from typing import Any
 import can
 
 from core.units import MPA
-from ecu import SAFE_COMMAND, Command, make_controller
+from ecu import ECU_PERIOD, SAFE_COMMAND, Command, make_controller
 from ecu.calibration import CalibrationTable, nominal
 from hil.errors import ConfigError
 from hil.nodes.base import (
@@ -51,7 +51,6 @@ class EcuNode(Node):
     """
 
     ROLE = "ecu"
-    PERIOD = 0.01
 
     def __init__(
         self,
@@ -74,7 +73,9 @@ class EcuNode(Node):
             raise ConfigError(f"the ECU has 1..4 channels (the DBC carries four), not {channels}; e.g. --channels 3")
         if sensor_timeout_periods < 1 or resume_periods < 1:
             raise ConfigError("sensor_timeout_periods and resume_periods must be at least 1")
-        consumed = ecu_side_reception(codec, self.PERIOD, n, ("BrakePressureDemand", "BrakePressureDemandNext"))
+        #: the control period: ValveCommandA's cycle time in the DBC (10 ms, the paper's 100 Hz)
+        self.period = codec.cycle_time_s("ValveCommandA") or ECU_PERIOD
+        consumed = ecu_side_reception(codec, self.period, n, ("BrakePressureDemand", "BrakePressureDemandNext"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
         # what the ECU's frames can carry, from the DBC
         self._ref_max = codec.signal_range_si("EcuStatusA", "PressureRef1")[1]
@@ -104,7 +105,7 @@ class EcuNode(Node):
         self.tables = tables
         self.controller = controller
         self.ctrls = [
-            make_controller(controller, period=self.PERIOD, **kw, **({} if t is None else {"table": t}))
+            make_controller(controller, period=self.period, **kw, **({} if t is None else {"table": t}))
             for t in tables
         ]
         choices = (

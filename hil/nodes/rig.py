@@ -104,6 +104,11 @@ class PlantNode(Node):
         self._next_names = [f"PressureDemandNext{ch}" for ch in range(1, 5)]
         # how far ahead BrakePressureDemandNext looks: one cycle of the demand frames (the DBC's)
         self.demand_period = self.cycle_of("BrakePressureDemand")
+        # the frames' slots in plant ticks, from the DBC's cycle times: status and demand every 10 ms,
+        # the ambient temperature every 100 ms (a slot's frames go out at its first tick run)
+        self._slot_ticks = round(self.cycle_of("PlantStatusA") / self.tick_s)
+        self._demand_ticks = round(self.demand_period / self.tick_s)
+        self._temp_ticks = round(self.cycle_of("AmbientTemperature") / self.tick_s)
         self.timeout_ticks = max(1, int(round(command_timeout_s / self.tick_s)))
         self.commands: list[ValveCommand] = [ValveCommand() for _ in range(self.n)]
         self._received: list[ValveCommand] = list(self.commands)
@@ -129,7 +134,8 @@ class PlantNode(Node):
         # scenario time 0 on the next 10-ms slot, so the first demand frame of the run carries t = 0, and not
         # before the rig's own loop has settled: its first tens of milliseconds run late (first calls, page
         # faults), measured to bunch the first three demand frames of a rig started after the ECU.
-        k = max(-(-self._now_tick // 10) * 10, int(round(START_SETTLE_S / self.tick_s)))
+        slot = self._demand_ticks
+        k = max(-(-self._now_tick // slot) * slot, int(round(START_SETTLE_S / self.tick_s)))
         if self.start_tick is None and k > self._now_tick:
             why += f" (clock starts at node time {k * self.tick_s:.3f} s, after the rig's start-up)"
         self.start_tick = k
@@ -223,15 +229,15 @@ class PlantNode(Node):
         self.send_soak(t_s)
         # A slot's frames go out at its first tick, or at the first tick run in it after an overrun; a change
         # of the Deenergised/CommandTimeout flags goes out at once, so the log shows when the plant reacted.
-        if k // 10 != self._slot10:
-            self._slot10 = k // 10
+        if k // self._slot_ticks != self._slot10:
+            self._slot10 = k // self._slot_ticks
             self._send_status(t_s)
             self._send_demand(t_s, k)
         elif flags_changed:
             self.stats["tx_on_change"] += 1
             self._send_status(t_s)
-        if k // 100 != self._slot100:
-            self._slot100 = k // 100
+        if k // self._temp_ticks != self._slot100:
+            self._slot100 = k // self._temp_ticks
             self.send(
                 "AmbientTemperature", {"AmbientTemperature": o.temperature_meas}, t_s
             )

@@ -119,7 +119,6 @@ class CalibrateNode(Node):
     """
 
     ROLE = "ecu"
-    PERIOD = 0.01
     STOP_PERIODS = 5  #: periods of 0 mA / mode Off sent at the end
     MASTER_WINDOW_S = 0.3
     MASTER_BAND = 0.05e6  #: MasterPressure samples over MASTER_WINDOW_S within this [Pa]: steady
@@ -150,7 +149,9 @@ class CalibrateNode(Node):
         n, cur = check_settings(channels, currents_mA, min_hold_s, max_hold_s, ramp_s, data_timeout_s,
                                 master_timeout_s)
         # an ECU's own frames (ValveCommandA, EcuStatusA) are consumed only to notice a second ECU on the bus
-        consumed = ecu_side_reception(codec, self.PERIOD, n, ("ValveCommandA", "EcuStatusA"))
+        #: the node's period: ValveCommandA's cycle time in the DBC, as the ECU it stands in for
+        self.period = codec.cycle_time_s("ValveCommandA") or 0.01
+        consumed = ecu_side_reception(codec, self.period, n, ("ValveCommandA", "EcuStatusA"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
         self.n = n
         self.currents_mA = cur
@@ -173,14 +174,14 @@ class CalibrateNode(Node):
         self.faults = 0
         self._period = self._new_period()
         self._history: deque[tuple[float, _Period]] = deque(maxlen=int(round(max(2.0, max_hold_s + 1.0)
-                                                                               / self.PERIOD)))
+                                                                               / self.period)))
         self._t0: float | None = None
         self._t_data: float | None = None
         self._empty = 0
         self._index = 0  # point being ramped to / held
         self._ramp_from = cur[0]
         self._ramp_k = 0
-        self._ramp_n = max(1, int(round(self.ramp_s / self.PERIOD))) if self.ramp_s > 0 else 0
+        self._ramp_n = max(1, int(round(self.ramp_s / self.period))) if self.ramp_s > 0 else 0
         self._hold_k = 0
         self._stop_k = 0
         self._armed = [False] * n  # channel seen energised (Deenergised 0) in PlantStatus
@@ -308,14 +309,14 @@ class CalibrateNode(Node):
             self.faults |= FAULT_SENSOR_INVALID
             self._abort(t_s, CalibrationAborted(
                 f"PlantPressures turned {self._pp.state.value} mid-sweep at {t_s - self._t0:.2f} s "
-                f"({self._where()}); check the bus and the plant, then run the calibration again"))
+                f"({self.where()}); check the bus and the plant, then run the calibration again"))
         elif self._empty >= self.loss_periods:
             self.faults |= FAULT_SENSOR_TIMEOUT
             self._abort(t_s, CalibrationAborted(
-                f"PlantPressures stopped mid-sweep: none for {self._empty * self.PERIOD * 1e3:.0f} ms at "
-                f"{t_s - self._t0:.2f} s ({self._where()}); is the plant still running?"))
+                f"PlantPressures stopped mid-sweep: none for {self._empty * self.period * 1e3:.0f} ms at "
+                f"{t_s - self._t0:.2f} s ({self.where()}); is the plant still running?"))
 
-    def _where(self) -> str:
+    def where(self) -> str:
         if self.phase == "wait_master":
             return "waiting for the master pressure"
         return f"point {self._index + 1} of {len(self.currents_mA)}, {self.currents_mA[self._index]:g} mA"
@@ -326,7 +327,7 @@ class CalibrateNode(Node):
 
     def _wait_master(self, t_s: float) -> None:
         assert self._t_data is not None
-        k = int(round(self.MASTER_WINDOW_S / self.PERIOD))
+        k = int(round(self.MASTER_WINDOW_S / self.period))
         win = [p for p in self._recent(k) if p.n]
         if len(win) >= k - 2 and len(self._history) >= k:
             lo = min(p.pm_min for p in win)
@@ -360,8 +361,8 @@ class CalibrateNode(Node):
         # This period's samples are the first (or a further) ones at the held current: the command went out
         # at the end of the previous period.
         self._hold_k += 1
-        held = self._hold_k * self.PERIOD
-        block = int(round(self.SETTLE_BLOCK_S / self.PERIOD))
+        held = self._hold_k * self.period
+        block = int(round(self.SETTLE_BLOCK_S / self.period))
         settled = [False] * self.n
         if self._hold_k >= 3 * block:
             win = self._recent(3 * block)
@@ -377,7 +378,7 @@ class CalibrateNode(Node):
         done = (held >= self.min_hold_s - 1e-9 and all(settled)) or held >= self.max_hold_s - 1e-9
         if not done:
             return
-        avg = self._recent(max(1, int(round(self.AVERAGE_S / self.PERIOD))))
+        avg = self._recent(max(1, int(round(self.AVERAGE_S / self.period))))
         cnt = sum(p.n for p in avg)
         pm = sum(p.pm_sum for p in avg) / cnt
         wheels = [sum(p.pw_sum[ch] for p in avg) / cnt for ch in range(self.n)]

@@ -15,7 +15,7 @@ from hil.errors import HilError
 from hil.run.buses import open_bus
 from hil.run.outputs import node_report
 from hil.run.protocol import ChildMessage, Kind
-from hil.run.settings import ECU_PERIOD, PLANT_PERIOD
+from hil.sim.kernel import Schedule
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
     from hil.scenarios import Scenario
@@ -74,7 +74,8 @@ def node_main(
             rt.MAX_SAMPLES = opts.max_timing_samples
         codec = Codec(load_database(opts.dbc))
         schedule: FaultSchedule = opts.faults if opts.faults is not None else FaultSchedule()
-        period = PLANT_PERIOD if role == "plant" else ECU_PERIOD
+        sched = Schedule.from_codec(codec)  # the DBC's periods: PlantPressures' and ValveCommandA's
+        period = sched.tick if role == "plant" else sched.ecu_period
         k0 = 0
         if activate is not None:
             q.put(ChildMessage(Kind.STANDBY, role, os.getpid(), None))

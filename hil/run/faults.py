@@ -109,8 +109,7 @@ _ALIASES = {"id": "frame_id"}
 
 
 def _message_sender(codec: Any, message: str) -> str:
-    senders = codec.database.get_message_by_name(message).senders
-    return "plant" if "PLANT" in senders else "ecu"
+    return str(codec.sender_role(message))
 
 
 def _check(f: Fault, where: str, codec: Any, channels: int | None = None) -> Fault:

@@ -19,7 +19,9 @@ from hil.run.children import RunOptions, node_main, recorder_main, serve_in_proc
 from hil.run.outputs import merge_fault_logs, merge_reports, read_fault_log
 from hil.run.protocol import ChildMessage, Kind
 from hil.run.protocol import wait_for as protocol_wait_for
-from hil.run.settings import ECU_PERIOD, PLANT_PERIOD, READY_TIMEOUT_S, START_DELAY_S
+from hil.run.settings import READY_TIMEOUT_S, START_DELAY_S
+from hil.sim.kernel import Schedule
+from hil.wire.codec import Codec, load_database
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
     from hil.scenarios import Scenario
@@ -102,6 +104,7 @@ def run_realtime(
     from hil.run.faults import FaultSchedule, InjectionLog
 
     opts = options or RunOptions()
+    sched = Schedule.from_codec(Codec(load_database(opts.dbc)))  # the nodes' periods, as the children take them
     schedule: FaultSchedule = opts.faults if opts.faults is not None else FaultSchedule()
     out_dir.mkdir(parents=True, exist_ok=True)
     for old in out_dir.glob("faults*.jsonl"):
@@ -217,7 +220,7 @@ def run_realtime(
                         runner_log.add(elapsed, role, kind, event, action="killed", pid=p.pid if p else None)
                     else:
                         proc, activate, tick = handles
-                        period = PLANT_PERIOD if role == "plant" else ECU_PERIOD
+                        period = sched.tick if role == "plant" else sched.ecu_period
                         now = (time.perf_counter_ns() - int(start_ns.value)) * 1e-9
                         tick.value = int(math.ceil(now / period)) + 1
                         activate.set()

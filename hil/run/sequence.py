@@ -44,8 +44,7 @@ class SequenceChecker(can.Listener):
         self._by_id = {fid: role for role, fid in SOAK_IDS.items()}
         self._sender_of: dict[int, str] = {}
         for name in codec.message_names:
-            senders = codec.database.get_message_by_name(name).senders
-            self._sender_of[codec.frame_id(name)] = "plant" if "PLANT" in senders else "ecu"
+            self._sender_of[codec.frame_id(name)] = codec.sender_role(name)
         self.senders = {role: _Sender() for role in SOAK_IDS}
         self._counter: dict[int, int] = {}
         self.counter_frames: Counter[int] = Counter()

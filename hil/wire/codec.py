@@ -253,6 +253,12 @@ class Codec:
         """Every signal of message ``name``, E2E trailer included, in DBC order."""
         return tuple(self._compiled(name).fields)
 
+    def sender_role(self, name: str) -> str:
+        """Which side sends message ``name``, from the DBC's sender: "plant" (node PLANT, the rig side) or
+        "ecu" (any other sender, the ECU side)."""
+        self._compiled(name)  # an unknown message: CodecError with suggestions
+        return "plant" if "PLANT" in self._cantools[name].senders else "ecu"
+
     def has_e2e(self, name: str) -> bool:
         """True when message ``name`` carries the AliveCounter/Crc trailer."""
         return self._compiled(name).e2e
