@@ -7,6 +7,7 @@ import sys
 from collections.abc import Sequence
 
 from hil.errors import HilError
+from hil.run import interrupts
 
 
 class _Parser(argparse.ArgumentParser):
@@ -39,27 +40,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def _sigterm_is_an_interrupt() -> None:
-    """SIGTERM (docker stop, kill, timeout) ends any command as Ctrl-C does, from the first line on."""
-    import signal
-
-    def handler(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    try:
-        signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread (main() called from a thread): leave the default
-        pass
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
-    _sigterm_is_an_interrupt()
+    interrupts.install()
     try:
         parser = build_parser(command)  # imports most of the package: a Ctrl-C here is an interrupt too
         args = parser.parse_args(argv)
     except KeyboardInterrupt:
+        interrupts.forget_caught()
         print("interrupted", file=sys.stderr)
         return 130
     try:
@@ -70,6 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        interrupts.forget_caught()
         print("interrupted", file=sys.stderr)
         return 130
 

@@ -87,7 +87,7 @@ def _check_out(path: str) -> Path:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from hil.cli.common import bus_spec, dbc_path
     from hil.run.buses import open_bus
-    from hil.run.realtime import sigterm_as_interrupt
+    from hil.run.interrupts import sigterm_as_interrupt
     from hil.run.rt import PeriodicLoop
     from hil.wire.codec import load_database
 

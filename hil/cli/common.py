@@ -262,7 +262,7 @@ def term_as_interrupt(fn: Any) -> Any:
     """SIGTERM (docker stop, kill, timeout) ends a standalone command the way Ctrl-C does: stats, flush."""
 
     def wrapped(args: argparse.Namespace) -> int:
-        from hil.run.realtime import sigterm_as_interrupt
+        from hil.run.interrupts import sigterm_as_interrupt
 
         with sigterm_as_interrupt():
             return int(fn(args))

@@ -44,7 +44,7 @@ def add_subparser(sub: Any) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil.run.realtime import sigterm_as_interrupt
+    from hil.run.interrupts import sigterm_as_interrupt
     from hil.run.runner import run
 
     with sigterm_as_interrupt():  # SIGTERM anywhere in the run, analysis included, ends it as Ctrl-C does

@@ -19,6 +19,7 @@ from enum import StrEnum
 from typing import Any
 
 from hil.errors import BusError, HilError
+from hil.run import interrupts
 
 __all__ = ["ChildError", "ChildMessage", "Kind", "wait_for"]
 
@@ -87,6 +88,7 @@ def wait_for(q: Any, procs: Sequence[Any], kind: Kind, roles: set[str], timeout:
     deadline = time.monotonic() + timeout
     pending = set(roles)
     while pending:
+        interrupts.check()  # an interrupt a finaliser swallowed still stops the run here
         left = deadline - time.monotonic()
         if left <= 0:
             raise BusError(f"{label}timed out waiting for {', '.join(sorted(pending))} to be {kind}")

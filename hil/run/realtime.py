@@ -14,8 +14,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from hil.errors import BusError, HilError
+from hil.run import interrupts
 from hil.run.buses import BusSpec
 from hil.run.children import RunOptions, node_main, recorder_main, serve_in_process
+from hil.run.interrupts import sigterm_as_interrupt
 from hil.run.outputs import merge_fault_logs, merge_reports, read_fault_log
 from hil.run.protocol import ChildMessage, Kind
 from hil.run.protocol import wait_for as protocol_wait_for
@@ -37,22 +39,6 @@ def sigint_ignored() -> Iterator[None]:
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
-@contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    def handler(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    try:
-        old = signal.signal(signal.SIGTERM, handler)
-    except ValueError:  # not the main thread
-        yield
-        return
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
 
 
 def reap(procs: list[Any], timeout: float = 5.0) -> list[str]:
@@ -234,6 +220,7 @@ def run_realtime(
                       duration, controller, progress, start_ns, supervise,
                       sample_rss if opts.soak else None, opts.rss_warmup_s)
     except KeyboardInterrupt:
+        interrupts.consume()  # taken: the shutdown below waits without raising it again
         interrupted = True
     except HilError as err:
         problems.append(str(err))
@@ -246,6 +233,7 @@ def run_realtime(
         except BusError as err:
             problems.append(f"recorder: {err}")
         except KeyboardInterrupt:
+            interrupts.consume()
             interrupted = True
         broker_stop.set()
         try:
@@ -254,6 +242,7 @@ def run_realtime(
         except BusError as err:
             problems.append(f"broker: {err}")
         except KeyboardInterrupt:
+            interrupts.consume()
             interrupted = True
         notes = reap(procs)
         for p in procs:
