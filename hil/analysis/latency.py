@@ -56,6 +56,7 @@ import numpy as np
 from hil.analysis.machine import MachineWatch, percentiles
 from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
+from hil.run.children import child_setup
 from hil.run.protocol import ChildMessage, Kind, wait_for
 from hil.run.settings import START_DELAY_S
 from hil.sim.kernel import Schedule
@@ -208,16 +209,11 @@ def join_e2e(
     return out
 
 
-def _ignore_sigint() -> int:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    return os.getppid()
-
-
 def _node_child(
     role: str, channel: str, sc: Any, controller: str, table: Any, seconds: float, ecu_offset_ns: int,
     ecu_margin_s: float | None, q: Any, go: Any, stop: Any, start_ns: Any,
 ) -> None:
-    parent = _ignore_sigint()
+    parent = child_setup()
     try:
         from hil.bus.local import INTERFACE
         from hil.nodes import EcuNode, PlantNode
@@ -263,29 +259,6 @@ def _node_child(
         q.put(ChildMessage.failed(role, os.getpid(), err))
 
 
-def _recorder_child(channel: str, path: str, q: Any, stop: Any) -> None:
-    parent = _ignore_sigint()
-    try:
-        from hil.bus.local import INTERFACE
-        from hil.nodes import RecorderNode
-        from hil.run.buses import open_bus
-
-        with open_bus({"interface": INTERFACE, "channel": channel}) as bus:
-            writer = can.CanutilsLogWriter(path, channel="vcan0")
-            rec = RecorderNode(bus, writer)
-            try:
-                q.put(ChildMessage(Kind.READY, "recorder", os.getpid(), None))
-                while not stop.is_set() and os.getppid() == parent:
-                    rec.drain(0.05)
-                while rec.drain(0.2):
-                    pass
-            finally:
-                writer.stop()
-        q.put(ChildMessage(Kind.DONE, "recorder", os.getpid(), {"frames": rec.frames}))
-    except Exception as err:
-        q.put(ChildMessage.failed("recorder", os.getpid(), err))
-
-
 def e2e_latency(
     seconds: float = 30.0,
     *,
@@ -306,8 +279,9 @@ def e2e_latency(
     parts in ms under ``samples``); the candump log goes to ``log_dir`` (a temporary folder by default,
     removed afterwards).
     """
+    from hil.bus.local import INTERFACE
     from hil.nodes.base import TABLE_FREE_CONTROLLERS, make_table
-    from hil.run.children import serve_in_process
+    from hil.run.children import recorder_main, serve_in_process
     from hil.scenarios import scenario
 
     sc = scenario(scenario_name)
@@ -350,7 +324,8 @@ def e2e_latency(
         spawn("broker", serve_in_process, q, broker_stop)
         wait("broker", {"broker"}, 30.0)
         channel = got["channel"]
-        spawn("recorder", _recorder_child, channel, str(log_dir / "candump.log"), q, stop)
+        spawn("recorder", recorder_main, {"interface": INTERFACE, "channel": channel}, str(log_dir / "candump.log"),
+              q, stop)
         wait("ready", {"recorder"}, 30.0)
         offset_ns = int(round(ecu_offset_s * 1e9))
         for role in ("plant", "ecu"):
