@@ -227,23 +227,18 @@ def run_realtime(
     finally:
         stop.set()
         go.set()
-        try:
-            if "recorder" in pids:
-                wait_for("done", {"recorder"}, 10.0)
-        except BusError as err:
-            problems.append(f"recorder: {err}")
-        except KeyboardInterrupt:
-            interrupts.consume()
-            interrupted = True
-        broker_stop.set()
-        try:
-            if spec.start_broker and "broker" in pids:
-                wait_for("done", {"broker"}, 5.0)
-        except BusError as err:
-            problems.append(f"broker: {err}")
-        except KeyboardInterrupt:
-            interrupts.consume()
-            interrupted = True
+        for role, wanted, timeout in (("recorder", "recorder" in pids, 10.0),
+                                      ("broker", spec.start_broker and "broker" in pids, 5.0)):
+            if role == "broker":
+                broker_stop.set()  # after the recorder has drained: it must not lose the last frames
+            try:
+                if wanted:
+                    wait_for("done", {role}, timeout)
+            except BusError as err:
+                problems.append(f"{role}: {err}")
+            except KeyboardInterrupt:
+                interrupts.consume()
+                interrupted = True
         notes = reap(procs)
         for p in procs:
             # a node killed on purpose by a restart fault is renamed "<role>-killed"; every other child must
