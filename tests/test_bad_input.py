@@ -95,6 +95,9 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["run", "--seed", "-1"], "--seed -1"),
         (["run", "--temperature", "300"], "outside the plant's -40..125"),
         (["run", "--lockstep", "--out", "/proc/hil-cannot-be-here"], "cannot create the directory"),
+        (["run", "--bus", "python-can", "-i", "nosuchiface"], "-i nosuchiface: python-can has no such interface"),
+        (["ecu", "-i", "socketcn", "-c", "vcan0"], "did you mean socketcan?"),
+        (["plant", "--bus", "local"], "--bus local needs the broker's channel"),
     ],
 )
 def test_bad_options(argv: list[str], expected: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -14,12 +14,12 @@ def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser("campaign", help="Monte Carlo tolerance campaign on the vectorised plant")
     p.add_argument("--valves", type=int, default=1000, help="number of valves to draw (default 1000)")
     p.add_argument("--controllers", default="pwm,ol-lpd,smc,smc-lpd", help="comma-separated controllers")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the drawn valves and the sensor noise (default 0)")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds per valve (default 6)")
     p.add_argument("--out", default="out/campaign", help="output folder (default out/campaign)")
     p.add_argument("--jobs", type=int, default=None,
                    help="processes for the controllers (default: one per CPU, at most one per controller)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_main)
 
 

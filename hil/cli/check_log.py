@@ -56,6 +56,9 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         "unknown_ids": [hex(i) for i in log.unknown_ids],
         "error_frames": len(log.error_frames),
     }
+    if not log.out_of_order:  # rates are meaningless on a log whose time runs backwards (a problem below)
+        times = {n: log.messages(n) for n, count in log.counts().items() if count > 1}
+        out["rates_hz"] = {n: round((t.size - 1) / (t[-1] - t[0]), 2) for n, t in times.items() if t[-1] > t[0]}
     from hil.analysis.report import demand_tracking
 
     channels = args.channels

@@ -50,6 +50,14 @@ def resolve_bus(
     if mode not in ("auto", "local", "python-can"):
         raise ConfigError(f"--bus {mode!r}: choose auto, local or python-can")
     looks_local = channel is not None and ":" in channel
+    mode_given = mode
+    if interface is not None and interface not in can.interfaces.VALID_INTERFACES | {localbus.INTERFACE}:
+        import difflib
+
+        near = difflib.get_close_matches(interface, sorted(can.interfaces.VALID_INTERFACES), n=1)
+        raise ConfigError(f"-i {interface}: python-can has no such interface"
+                          + (f" (did you mean {near[0]}?)" if near else "")
+                          + "; e.g. socketcan, pcan, kvaser, vector, hil-local")
     if mode == "auto":
         if interface is not None:
             mode = "python-can"
@@ -69,8 +77,10 @@ def resolve_bus(
             localbus.parse_channel(channel)  # raises ConfigError with the fix
             return BusSpec("local", _kw(localbus.INTERFACE, channel, None))
         if not may_start_broker:
+            given = "--bus local needs the broker's channel" if mode_given == "local" else \
+                "no vcan0 here and no local bus given"
             raise ConfigError(
-                "no vcan0 here and no local bus given: start one with `hil bus` and pass "
+                f"{given}: start one with `hil bus` and pass "
                 "--bus local -c 127.0.0.1:PORT (the channel it prints), or -i/-c for a real interface"
             )
         return BusSpec("local", {"interface": localbus.INTERFACE}, start_broker=True)
@@ -105,7 +115,8 @@ def open_bus(kwargs: dict[str, Any], connect_timeout: float = 0.0) -> can.BusABC
         raise ConfigError(f"--connect-timeout {connect_timeout} must be a number of seconds >= 0")
     if kwargs.get("interface") == localbus.INTERFACE and localbus.INTERFACE not in can.interfaces.BACKENDS:
         localbus.register()  # not installed (a source tree): the entry point that names hil-local is missing
-    deadline = time.monotonic() + connect_timeout
+    t0 = time.monotonic()
+    deadline = t0 + connect_timeout
     said = False
     while True:
         try:
@@ -114,7 +125,8 @@ def open_bus(kwargs: dict[str, Any], connect_timeout: float = 0.0) -> can.BusABC
             shown = ", ".join(f"{k}={v!r}" for k, v in kwargs.items()) or "python-can's configuration"
             retry = isinstance(err, (can.CanInitializationError, OSError)) and time.monotonic() < deadline
             if not retry:
-                waited = f" (tried for {connect_timeout:g} s)" if connect_timeout > 0 else ""
+                tried = time.monotonic() - t0
+                waited = f" (tried for {tried:.1f} s)" if said else ""
                 raise BusError(
                     f"cannot open the CAN bus ({shown}){waited}: {err}; "
                     "check -i/-c/-b, that the bus (e.g. `hil bus`) is up, the driver, or python-can's config file"
