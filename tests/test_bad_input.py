@@ -46,6 +46,11 @@ DBC_CASES = {
     "beyond dlc": (DBC.replace("SG_ WheelPressure4 : 42|10@1+", "SG_ WheelPressure4 : 60|10@1+"),
                    "but the message has only 8 bytes"),
     "not a file": (None, "no such DBC file"),
+    # the nodes take their periods from the DBC: one the rig cannot run is refused before anything starts
+    "ecu period too long": (DBC.replace('BA_ "GenMsgCycleTime" BO_ 512 10;', 'BA_ "GenMsgCycleTime" BO_ 512 65535;'),
+                            "the ECU must send at least every 15 ms"),
+    "ecu period not whole ticks": (DBC.replace('BA_ "GenMsgCycleTime" BO_ 256 1;', 'BA_ "GenMsgCycleTime" BO_ 256 3;'),
+                                   "not a whole number of plant ticks"),
 }
 
 

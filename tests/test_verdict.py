@@ -19,6 +19,7 @@ import pytest
 from support import marked_pids
 
 from hil.run.verdict import EXIT_CODES, judge, worst
+from hil.wire.codec import default_dbc_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -186,3 +187,20 @@ def test_sigint_during_start_up_is_an_interrupt_not_a_traceback(tmp_path: Path, 
     assert "Traceback" not in err and err.strip().splitlines()[-1] == "interrupted"
     time.sleep(0.5)
     assert marked_pids(marker) == []
+
+
+def test_rates_are_judged_against_the_run_dbc(tmp_path: Path) -> None:
+    """A DBC with the ECU at 7 ms: the nodes follow it, and so does the verdict (not a fixed 100 Hz)."""
+    dbc = tmp_path / "ecu7.dbc"
+    dbc.write_text(default_dbc_path().read_text().replace('BA_ "GenMsgCycleTime" BO_ 512 10;',
+                                                          'BA_ "GenMsgCycleTime" BO_ 512 7;'))
+    from hil.cli import main
+
+    assert main(["run", "--lockstep", "--duration", "1", "--dbc", str(dbc), "--out", str(tmp_path / "r"),
+                 "--no-progress"]) == 0
+    entry = json.loads((tmp_path / "r" / "summary.json").read_text())["controllers"]["smc-lpd"]
+    assert entry["status"] == "ok", entry["problems"]
+    assert abs(entry["rates_hz"]["ValveCommandA"] - 1000 / 7) < 1.0
+    # and the same log judged with the packaged DBC's rates is off
+    status, problems, _ = judge(entry, {}, 1.0, faults=False)
+    assert status == "degraded" and any("ValveCommandA at 142.9 Hz, outside 100 Hz" in p for p in problems)

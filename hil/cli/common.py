@@ -128,9 +128,16 @@ def dbc_path(args: argparse.Namespace) -> str | None:
     level = logger.level
     logger.setLevel(logging.ERROR)
     try:
-        load_database(path)
+        db = load_database(path)
     finally:
         logger.setLevel(level)
+    from hil.sim.kernel import Schedule
+    from hil.wire.codec import Codec
+
+    try:  # the nodes take their periods from it: a schedule the rig cannot run is refused here, not mid-run
+        Schedule.from_codec(Codec(db))
+    except ConfigError as err:
+        raise ConfigError(f"--dbc {path or 'dbc/brake_hil.dbc'}: {err}") from err
     return path
 
 

@@ -177,7 +177,8 @@ def run(
 
     def record(name: str, entry: dict[str, Any] | None, info: dict[str, Any], extra: list[str]) -> None:
         status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
-                                                  duration, faults is not None and bool(faults.faults))
+                                                  duration, faults is not None and bool(faults.faults),
+                                                  rates=verdict.rates_of(codec))
         block = dict(entry) if entry is not None else {}
         block.update(status=status, problems=problems)
         if skipped:

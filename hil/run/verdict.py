@@ -7,7 +7,7 @@ themselves. The exit status of ``hil run`` follows the status (:data:`EXIT_CODES
 Failed: a part died or reported no result, the recorder's log is missing or unreadable, or the log holds
 less than :data:`MIN_FRACTION_FAILED` of the sensor frames the run should have produced. Degraded: the log is
 short of frames (below :data:`MIN_FRACTION`), a message's rate is off by more than :data:`RATE_TOL`, the
-sensor frame stream has a gap longer than :data:`MAX_GAP_S`, the plant missed more than
+sensor frame stream has a gap longer than one ECU period, the plant missed more than
 :data:`MAX_OVERRUN_FRACTION` of its deadlines, frames came from a sender that is not part of the run (IDs
 outside the DBC, extra bus clients, a flooding client), the broker dropped frames, a receiver saw frames
 lost, repeated, out of sequence or corrupted, or the ECU went to its safe state. With a fault schedule the
@@ -27,11 +27,33 @@ EXIT_CODES = {"ok": 0, "degraded": 1, "failed": 3, "interrupted": 130}
 MIN_FRACTION = 0.98  #: PlantPressures frames in the log / expected, below which the run is degraded
 MIN_FRACTION_FAILED = 0.90  #: ... below which it failed
 RATE_TOL = 0.02  #: relative error of a message's rate from its DBC cycle time
-MAX_GAP_S = 0.010  #: longest allowed gap in the 1 ms PlantPressures stream: one ECU period, so that no control
-#: period can have been without fresh sensor data (the VM alone stalls a loop for up to 2-9 ms now and then)
 MAX_OVERRUN_FRACTION = 0.005  #: plant deadlines missed / ticks
-RATES = {"PlantPressures": 1000.0, "ValveCommandA": 100.0, "BrakePressureDemand": 100.0}
+#: the messages whose rates are judged, against the DBC's cycle times (:func:`rates_of`). The longest allowed
+#: gap in the PlantPressures stream is one ECU period (ValveCommandA's cycle), so that no control period can
+#: have been without fresh sensor data (the VM alone stalls a loop for up to 2-9 ms now and then)
+RATED = ("PlantPressures", "ValveCommandA", "BrakePressureDemand")
 BAD_E2E = ("OKSOMELOST", "REPEATED", "WRONGSEQUENCE", "ERROR")
+
+
+def rates_of(codec: Any) -> dict[str, float]:
+    """The rates [Hz] the DBC's cycle times give the judged messages."""
+    out = {}
+    for name in RATED:
+        cycle = codec.cycle_time_s(name)
+        if cycle:
+            out[name] = 1.0 / cycle
+    return out
+
+
+_PACKAGED: dict[str, float] = {}
+
+
+def _packaged_rates() -> dict[str, float]:
+    if not _PACKAGED:
+        from hil.wire.codec import Codec, load_database
+
+        _PACKAGED.update(rates_of(Codec(load_database())))
+    return _PACKAGED
 
 
 def worst(statuses: list[str]) -> str:
@@ -40,12 +62,14 @@ def worst(statuses: list[str]) -> str:
 
 
 def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, faults: bool,
-          expected_clients: int = 3) -> tuple[str, list[str], list[str]]:
+          expected_clients: int = 3, rates: dict[str, float] | None = None) -> tuple[str, list[str], list[str]]:
     """(status, problems, checks left out) of one controller's run.
 
     ``entry`` is :func:`hil.analysis.report.analyse` of its log plus what the runner added (None when the log could
-    not be read), ``info`` what the runner returned (``problems``, ``timing``, ``bus``).
+    not be read), ``info`` what the runner returned (``problems``, ``timing``, ``bus``). ``rates`` are those of the
+    run's DBC (:func:`rates_of`; the packaged DBC's when not given).
     """
+    expected_hz = rates if rates is not None else _packaged_rates()
     failed: list[str] = list(info.get("problems", []))
     degraded: list[str] = []
     skipped: list[str] = []
@@ -53,7 +77,7 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         failed.append("the run's candump.log could not be read back")
         return "failed", failed, skipped
     frames = entry.get("frames", {})
-    expected = int(round(duration * 1000.0))
+    expected = int(round(duration * expected_hz.get("PlantPressures", 1000.0)))
     got = int(frames.get("PlantPressures", 0))
     if expected > 0:
         frac = got / expected
@@ -71,19 +95,20 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         degraded.append("no demand frames of a running scenario in the log: tracking judged against PressureRef")
     elif abs(float(tracking.get("span_s", 0.0)) - duration) > 0.011:
         degraded.append(f"the scenario window in the log is {tracking['span_s']:.3f} s, not {duration:g} s")
-    rates = entry.get("rates_hz", {})
+    rates_hz = entry.get("rates_hz", {})
     timing = info.get("timing", {})
     realtime = timing.get("mode") == "realtime"
     if faults:
         skipped += ["rates", "gaps", "unknown IDs", "E2E statuses", "ECU safe state"]
     else:
-        for name, hz in RATES.items():
-            r = float(rates.get(name, 0.0))
+        for name, hz in expected_hz.items():
+            r = float(rates_hz.get(name, 0.0))
             if abs(r - hz) > RATE_TOL * hz:
                 degraded.append(f"{name} at {r:.1f} Hz, outside {hz:g} Hz +- {RATE_TOL:.0%}")
         gap = entry.get("max_gap_ms", {}).get("PlantPressures")
-        if gap is not None and gap > MAX_GAP_S * 1e3:
-            degraded.append(f"a {gap:.1f} ms gap in PlantPressures (limit {MAX_GAP_S * 1e3:g} ms)")
+        max_gap_ms = 1e3 / expected_hz.get("ValveCommandA", 100.0)
+        if gap is not None and gap > max_gap_ms:
+            degraded.append(f"a {gap:.1f} ms gap in PlantPressures (limit {max_gap_ms:g} ms, one ECU period)")
         if entry.get("unknown_ids"):
             degraded.append(f"frames from foreign senders: IDs {', '.join(entry['unknown_ids'])} are not in the DBC")
         for role, rep in entry.get("nodes", {}).items():

@@ -27,7 +27,9 @@ from typing import Protocol
 
 from core.errors import ConfigError
 
-__all__ = ["Schedule", "Step", "simulate"]
+__all__ = ["MAX_ECU_PERIOD_S", "Schedule", "Step", "simulate"]
+
+MAX_ECU_PERIOD_S = 0.015  #: longest ECU period: the rig's 30 ms command timeout spans at least two of them
 
 Step = Callable[[int, float], None]
 """A callback of the kernel: (index, simulated time [s])."""
@@ -58,12 +60,19 @@ class Schedule:
 
     @classmethod
     def from_codec(cls, codec: _Cycles) -> Schedule:
-        """From the DBC: the plant publishes PlantPressures every tick, the ECU sends ValveCommandA every period."""
+        """From the DBC: the plant publishes PlantPressures every tick, the ECU sends ValveCommandA every period.
+
+        The period must be a whole number of ticks, and at most :data:`MAX_ECU_PERIOD_S`: the rig de-energises a
+        valve whose newest command is 30 ms old, so a slower ECU would be timed out between its own frames."""
         tick = codec.cycle_time_s("PlantPressures")
         period = codec.cycle_time_s("ValveCommandA")
         if tick is None or period is None:
             raise ConfigError("the DBC gives PlantPressures or ValveCommandA no cycle time (GenMsgCycleTime); "
-                              "a lockstep run is scheduled from them")
+                              "the nodes and the lockstep runs are scheduled from them")
+        if period > MAX_ECU_PERIOD_S + 1e-12:
+            raise ConfigError(f"the DBC gives ValveCommandA a cycle of {period * 1e3:g} ms; the rig times out a "
+                              f"command after 30 ms, so the ECU must send at least every {MAX_ECU_PERIOD_S * 1e3:g} "
+                              "ms (the packaged DBC: 10 ms)")
         return cls.of(tick, period)
 
     @property
