@@ -103,6 +103,11 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["run", "--bus", "python-can", "-i", "nosuchiface"], "-i nosuchiface: python-can has no such interface"),
         (["ecu", "-i", "socketcn", "-c", "vcan0"], "did you mean socketcan?"),
         (["plant", "--bus", "local"], "--bus local needs the broker's channel"),
+        (["run", "--valves", "valve1,,valve2"], "has an empty entry"),
+        (["run", "--connect-timeout", "-1"], "--connect-timeout -1.0 must be a number of seconds >= 0"),
+        (["run", "--bus", "python-can", "-i", "socketcan", "-c", "nosuchcan9", "--connect-timeout", "0"],
+         "cannot open the CAN bus"),
+        (["record", "--bus", "local", "-c", "10.0.0.1:5000"], "the command line has no way to expose it"),
     ],
 )
 def test_bad_options(argv: list[str], expected: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -340,3 +340,11 @@ if __name__ == "__main__":
     count, out_path = int(float(sys.argv[1])), Path(sys.argv[2])
     write_synthetic_log(out_path, count)
     print(f"{count} lines -> {out_path}")
+
+
+def test_check_log_refuses_an_empty_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    empty = tmp_path / "empty.log"
+    empty.write_bytes(b"")
+    assert main(["check-log", str(empty)]) == 2  # no frame is no verdict, not an "ok"
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "holds no frame at all" in err

@@ -30,13 +30,13 @@ def check_host(host: str, allow_remote: bool) -> str:
         addr = ipaddress.ip_address(host)
     except ValueError:
         raise ConfigError(
-            f"local bus host {host!r} is not an IP address; use 127.0.0.1 (or pass allow_remote=True "
-            "with an explicit address to leave the machine, at your own risk)"
+            f"local bus host {host!r} is not an IP address; use -c 127.0.0.1:PORT (from Python, Broker and LocalBus "
+            "take allow_remote=True with an explicit address to leave the machine, at your own risk)"
         ) from None
     if not addr.is_loopback and not allow_remote:
         raise ConfigError(
-            f"the local bus only uses loopback addresses, not {host}: it has no authentication; "
-            "use 127.0.0.1, or pass allow_remote=True explicitly if you really mean to expose it"
+            f"the local bus only uses loopback addresses, not {host}: it has no authentication; use -c "
+            "127.0.0.1:PORT (the command line has no way to expose it; from Python, allow_remote=True does)"
         )
     return str(addr)
 

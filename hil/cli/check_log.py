@@ -33,6 +33,11 @@ def cmd_check_log(args: argparse.Namespace) -> int:
 
     dbc = dbc_path(args)
     log = load_log(args.log, dbc, strict=False)  # every malformed line a problem, not the end of the read
+    if not len(log.frames) and not log.problems:
+        from hil.errors import LogError
+
+        raise LogError(f"{args.log}: holds no frame at all (an empty file); nothing to check: record a run first, "
+                       "e.g. `hil record --out run.log`")
     acc = frame_accounting(log, clock=False)  # any log: a sender's overrun is a gap, not a loss
     import numpy as np
 

@@ -93,7 +93,11 @@ def scenario_from_args(args: argparse.Namespace) -> Any:
         sc = sc.with_(seed=seed)
     valves = getattr(args, "valves", None)
     if valves is not None:
-        names = tuple(v.strip() for v in valves.split(",") if v.strip())
+        names = tuple(v.strip() for v in valves.split(","))
+        if "" in names and any(names):
+            raise ConfigError(f"--valves {valves!r} has an empty entry; give one preset per channel, "
+                              "e.g. --valves valve1,valve2")
+        names = tuple(n for n in names if n)
         if not 1 <= len(names) <= MAX_CHANNELS:
             raise ConfigError(
                 f"--valves gives {len(names)} channel(s); the DBC carries 1..{MAX_CHANNELS}, "
@@ -177,6 +181,9 @@ def bus_spec(args: argparse.Namespace, may_start_broker: bool) -> Any:
 
     if args.no_fifo if hasattr(args, "no_fifo") else False:
         os.environ["HIL_NO_FIFO"] = "1"
+    timeout = getattr(args, "connect_timeout", 0.0)
+    if not (math.isfinite(timeout) and timeout >= 0):
+        raise ConfigError(f"--connect-timeout {timeout} must be a number of seconds >= 0, e.g. --connect-timeout 10")
     return resolve_bus(
         args.bus, args.interface, args.channel, args.bitrate, may_start_broker=may_start_broker
     )

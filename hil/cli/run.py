@@ -66,6 +66,13 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     params = gains_from_args(args, controllers)
     table, table_source = table_from_args(args, sc.channels)
     spec = None if args.lockstep else bus_spec(args, may_start_broker=True)
+    if spec is not None and spec.kind != "local":
+        # a bus that cannot be opened (no vcan0, an unplugged adapter) is one line now, not three failed children;
+        # the local bus is left out: a test connection would count as a client of the run
+        from hil.run.buses import open_bus
+
+        with open_bus(spec.kwargs, connect_timeout=args.connect_timeout):
+            pass
     out = out_dir(args.out)
     summary = run(
         sc,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import math
 import time
 from dataclasses import dataclass, field
@@ -123,7 +124,10 @@ def open_bus(kwargs: dict[str, Any], connect_timeout: float = 0.0) -> can.BusABC
             return can.Bus(**kwargs)
         except (can.CanError, NotImplementedError, ValueError, OSError) as err:
             shown = ", ".join(f"{k}={v!r}" for k, v in kwargs.items()) or "python-can's configuration"
-            retry = isinstance(err, (can.CanInitializationError, OSError)) and time.monotonic() < deadline
+            # a kernel without CAN (EAFNOSUPPORT) will not grow it while we wait; a bus still starting may come up
+            retry = (isinstance(err, (can.CanInitializationError, OSError)) and time.monotonic() < deadline
+                     and getattr(err, "errno", None) != errno.EAFNOSUPPORT
+                     and "Address family not supported" not in str(err))
             if not retry:
                 tried = time.monotonic() - t0
                 waited = f" (tried for {tried:.1f} s)" if said else ""
