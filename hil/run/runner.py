@@ -104,7 +104,8 @@ def _safe_analyse(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], 
         _, entry, _ = _analyse_job(sc, name, run_dir, info, mode, dbc)
         return entry, []
     except LogError as err:
-        return None, [f"{run_dir / 'candump.log'}: {err}"]
+        path = str(run_dir / "candump.log")
+        return None, [str(err) if str(err).startswith(path) else f"{path}: {err}"]  # the path said once
     except OSError as err:
         return None, [f"{run_dir}: cannot write the run's outputs ({err.strerror or err})"]
 
