@@ -23,6 +23,7 @@ def _window(t: Array, t0: float | None, t1: float | None) -> np.ndarray[Any, np.
         mask &= t <= t1
     return mask
 
+
 def _span(t0: float | None, t1: float | None) -> str:
     if t0 is None and t1 is None:
         return "in the whole log"
@@ -30,11 +31,14 @@ def _span(t0: float | None, t1: float | None) -> str:
     hi = "end" if t1 is None else f"t={t1:.4f} s"
     return f"between {lo} and {hi}"
 
+
 def _ms(seconds: float) -> str:
     return f"{seconds * 1e3:.3f} ms"
 
+
 def _with_unit(value: float, unit: str) -> str:
     return f"{value:.6g} {unit}".rstrip()
+
 
 def cycle_stats(
     log: Log, message: str, window: tuple[float | None, float | None] | None = None
@@ -72,6 +76,7 @@ def cycle_stats(
         "rate_hz": 1.0 / mean if mean > 0 else float("inf"),
         "worst_gap_at": float(t[worst + 1]),
     }
+
 
 def assert_cycle_time(
     log: Log,
@@ -113,6 +118,7 @@ def assert_cycle_time(
         )
     return stats
 
+
 def assert_signal_in_band(
     log: Log, signal: str, lo: float, hi: float, t0: float | None = None, t1: float | None = None
 ) -> None:
@@ -140,6 +146,7 @@ def assert_signal_in_band(
             f"  worst at t={t[worst]:.6f} s: {_with_unit(v[worst], unit)}"
         )
 
+
 def _reference(log: Log, reference: str | tuple[Array, Array]) -> tuple[Array, Array, str]:
     if isinstance(reference, str):
         rt, rv = log.series(reference)
@@ -150,6 +157,7 @@ def _reference(log: Log, reference: str | tuple[Array, Array]) -> tuple[Array, A
     if len(rt) > 1 and not (np.diff(rt) >= 0).all():
         raise LogError("the reference times are not in ascending order; sort (t, v) by t first")
     return rt, rv, "the given reference"
+
 
 def _tracking_errors(
     log: Log, signal: str, reference: str | tuple[Array, Array], t0: float | None, t1: float | None
@@ -169,6 +177,7 @@ def _tracking_errors(
         )
     return t[held], v[held] - rv[index[held]], ref_name
 
+
 def tracking_rmse(
     log: Log,
     signal: str,
@@ -181,6 +190,7 @@ def tracking_rmse(
     """
     _, err, _ = _tracking_errors(log, signal, reference, t0, t1)
     return float(np.sqrt(np.mean(err**2)))
+
 
 def assert_tracking_rmse(
     log: Log,
@@ -205,11 +215,13 @@ def assert_tracking_rmse(
         )
     return rmse
 
+
 @dataclass(frozen=True)
 class _Latency:
     command_at: float
     response_at: float
     direction: str
+
 
 def _latency(
     log: Log,
@@ -254,6 +266,7 @@ def _latency(
         )
     return _Latency(command_at, float(rt[hits[0]]), direction)
 
+
 def command_to_response_latency(
     log: Log,
     command_signal: str,
@@ -271,6 +284,7 @@ def command_to_response_latency(
     """
     lat = _latency(log, command_signal, response_signal, threshold, t0, direction)
     return lat.response_at - lat.command_at
+
 
 def assert_latency(
     log: Log,
@@ -296,14 +310,17 @@ def assert_latency(
         )
     return latency
 
+
 def _first_times(frames: Sequence[Frame], limit: int = 5) -> str:
     shown = ", ".join(f"t={f.t:.6f} s" for f in frames[:limit])
     return shown + (f" and {len(frames) - limit} more" if len(frames) > limit else "")
+
 
 def _id_text(frame_id: int) -> str:
     if frame_id & CAN_EFF_FLAG:
         return f"{frame_id & 0x1FFFFFFF:08X} (extended)"
     return f"{frame_id:03X}"
+
 
 def assert_no_unknown_ids(log: Log) -> None:
     """Assert every frame's ID is defined in the DBC."""
@@ -319,6 +336,7 @@ def assert_no_unknown_ids(log: Log) -> None:
         + "\n".join(lines)
     )
 
+
 def assert_no_error_frames(log: Log) -> None:
     """Assert the log holds no CAN error frames."""
     if log.error_frames:
@@ -326,6 +344,7 @@ def assert_no_error_frames(log: Log) -> None:
             f"{log.path}: expected no error frames, seen {len(log.error_frames)} at "
             f"{_first_times(log.error_frames)}"
         )
+
 
 class Assertions:
     """This module's assertions and measurements as methods: what the ``hil_assert`` pytest fixture gives."""

@@ -31,6 +31,7 @@ def _latency_sender(channel: str, rate_hz: float, count: int, ready: Any) -> Non
 
         PeriodicLoop(1.0 / rate_hz, spin_margin_s=0.0003).run(tick)
 
+
 def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int = 200) -> dict[str, float]:
     """One-way latency through a broker, sender and receiver in separate processes [us].
 

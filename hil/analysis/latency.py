@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing
 import os
 import signal
 import sys
@@ -57,7 +56,7 @@ from hil.analysis.machine import MachineWatch, percentiles
 from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
 from hil.run.children import child_setup
-from hil.run.protocol import ChildMessage, Kind, wait_for
+from hil.run.protocol import ChildMessage, Kind, Signals, wait_for
 from hil.run.settings import START_DELAY_S
 from hil.sim.kernel import Schedule
 from hil.wire import e2e
@@ -287,10 +286,8 @@ def e2e_latency(
     sc = scenario(scenario_name)
     if table is None and controller not in TABLE_FREE_CONTROLLERS:
         table = make_table()
-    ctx = multiprocessing.get_context("spawn")
-    q: Any = ctx.Queue()
-    go, stop, broker_stop = ctx.Event(), ctx.Event(), ctx.Event()
-    start_ns: Any = ctx.Value("q", 0)
+    sig = Signals.make()  # the queue, the start/stop events and the start instant shared with the children
+    ctx, q, go, stop, broker_stop, start_ns = sig.ctx, sig.q, sig.go, sig.stop, sig.broker_stop, sig.start_ns
     procs: list[Any] = []
     got: dict[str, Any] = {}
     tmp = None

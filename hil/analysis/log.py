@@ -32,7 +32,6 @@ from hil.wire.codec import Codec, load_database
 __all__ = ["Log", "load_log", "open_writer"]
 
 
-
 class Log:
     """A decoded candump log of one channel. Build it with :func:`load_log`.
 

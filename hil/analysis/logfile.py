@@ -65,6 +65,7 @@ class Frame(NamedTuple):
     is_fd: bool = False
     line: int = 0
 
+
 @dataclass(frozen=True)
 class Problem:
     """Something wrong with a log: ``kind`` is one of ``malformed``, ``truncated``, ``out_of_order``,
@@ -78,6 +79,7 @@ class Problem:
 
     def as_dict(self) -> dict[str, object]:
         return {"kind": self.kind, "line": self.line, "count": self.count, "message": self.message}
+
 
 class LazyFrames(Sequence[Any]):
     """A read-only list whose items are built on access from index arrays, never all kept at once."""
@@ -116,6 +118,7 @@ class LazyFrames(Sequence[Any]):
         head = ", ".join(repr(x) for x in self[:3])
         return f"[{head}{', ...' if len(self) > 3 else ''}] ({len(self)} items)"
 
+
 class RawLog(NamedTuple):
     ns: np.ndarray[Any, Any]  # int64 absolute timestamps, nanoseconds
     fid: np.ndarray[Any, Any]  # uint32: ID | CAN_EFF_FLAG for 29-bit; the logged ID (ERR flag set) for errors
@@ -129,6 +132,7 @@ class RawLog(NamedTuple):
     channels: list[str]  # every channel seen, in order of appearance
     counts: list[int]  # frames per channel, including those of channels not kept
     problems: list[Problem]
+
 
 def _diagnose(text: bytes) -> tuple[str, str]:
     """(kind, reason) for a line the fast pattern refused: why it is not a ``candump -L`` line."""
@@ -180,6 +184,7 @@ def _diagnose(text: bytes) -> tuple[str, str]:
         return "length", f"{kind} with {len(body) // 2} data bytes; {allowed}"
     return "generic", "not a candump -L frame"  # pragma: no cover - the fast pattern takes every other line
 
+
 def _malformed(source: Path, number: int, text: bytes) -> str:
     kind, reason = _diagnose(text)
     where = f"{source}:{number}"
@@ -187,6 +192,7 @@ def _malformed(source: Path, number: int, text: bytes) -> str:
         return f"{where}: {reason}"
     shown = text.decode("ascii", "replace").strip()[:60]
     return f"{where}: malformed candump -L line {shown!r} ({reason}); {_EXPECTED}"
+
 
 def _open_regular(source: Path) -> int:
     """A read-only descriptor of ``source``, refused unless it is a regular file (checked before reading:
@@ -208,6 +214,7 @@ def _open_regular(source: Path) -> int:
         )
     os.set_blocking(fd, True)
     return fd
+
 
 def read_raw(source: Path, strict: bool, want: str | None) -> RawLog:
     """Stream ``source`` line by line into compact arrays; see the module docstring for the rules."""
@@ -347,6 +354,7 @@ def read_raw(source: Path, strict: bool, want: str | None) -> RawLog:
         fd_rows=np.frombuffer(fd_rows, dtype=np.uint8).reshape(-1, 64), fd_row_of=fd_row_of,
         channels=[c.decode("ascii") for c in channels], counts=per_channel, problems=problems,
     )
+
 
 def select_rows(read: RawLog, keep: np.ndarray[Any, Any]) -> RawLog:
     return read._replace(

@@ -20,6 +20,7 @@ def percentiles(values: np.ndarray, scale: float) -> dict[str, float]:
         "max": float(values.max()) * scale,
     }
 
+
 def _cpu_busy_s() -> tuple[float, float]:
     """(busy, total) CPU seconds of the whole machine since boot, from /proc/stat."""
     fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]
@@ -28,11 +29,13 @@ def _cpu_busy_s() -> tuple[float, float]:
     total = sum(ticks)
     return (total - ticks[3] - ticks[4]) / hz, total / hz
 
+
 def _own_cpu_s() -> float:
     import resource
 
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
 
 def _realtime_processes(exclude: set[int]) -> dict[int, str]:
     """User processes under SCHED_FIFO or SCHED_RR (kernel threads and ``exclude`` left out): pid -> name."""
@@ -51,6 +54,7 @@ def _realtime_processes(exclude: set[int]) -> dict[int, str]:
         if rest[38] in ("1", "2"):  # SCHED_FIFO, SCHED_RR
             found[int(entry.name)] = comm
     return found
+
 
 class MachineWatch:
     """What else the machine did while a measurement ran: other real-time processes and others' CPU.

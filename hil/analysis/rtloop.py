@@ -19,6 +19,7 @@ from hil.wire import e2e
 
 START_DELAY_NS = 50_000_000  #: from rt_loop's start to its first deadline
 
+
 def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
     """Run the 1 kHz loop in this process for ``seconds`` with the work item above; figures in us."""
     from hil.run.rt import PeriodicLoop
@@ -69,6 +70,7 @@ def rt_loop(seconds: float, fifo: bool | None = None) -> dict[str, Any]:
         "spin_margin_us": stats["spin_margin_us"],
     }
 
+
 class RtChild:
     """:func:`rt_loop` running in a fresh Python process (``HIL_NO_FIFO=1`` in its environment if ``no_fifo``);
     :meth:`result` waits for it and returns its figures."""
@@ -99,6 +101,7 @@ class RtChild:
         result: dict[str, Any] = json.loads(out)
         result["machine"] = self.watch.summary()
         return result
+
 
 def rt_loop_in_child(seconds: float, no_fifo: bool = False) -> dict[str, Any]:
     """:func:`rt_loop` in a fresh Python process; see :class:`RtChild`."""

@@ -46,6 +46,7 @@ _CLIENT_HISTORY = 64  # departed clients kept in stats["clients"]
 
 _FLOODS_MAX = 100
 
+
 @dataclass(eq=False)  # hashable by identity (kept in a set while paused)
 class _Client:
     sock: socket.socket
@@ -63,6 +64,7 @@ class _Client:
     rate_n: int = 0
     throttled: bool = False  # paused at least once in the current accounting window
     flood: dict[str, Any] | None = None  # its open entry in Broker.stats["floods"]
+
 
 class Broker:
     """Relays frames between TCP clients on loopback; one thread, one selector, no per-client threads.
@@ -456,6 +458,7 @@ class Broker:
                 client.stalled_since = time.monotonic()  # queued, and the last byte the kernel took was now
         self._set_events(client)
 
+
 def recv_now(sock: socket.socket, n: int) -> bytes | None:
     """What a non-blocking socket has now (at most ``n`` bytes): None when nothing yet, ``b""`` when the peer
     closed or the socket failed."""
@@ -467,6 +470,7 @@ def recv_now(sock: socket.socket, n: int) -> bytes | None:
         return b""
 
 BROKER_PRIORITY = 10  #: SCHED_FIFO priority of the relaying thread (the nodes' loops use 10 as well)
+
 
 def thread_fifo(priority: int) -> bool:
     """SCHED_FIFO for the calling thread where permitted; False (and nothing changed) otherwise."""

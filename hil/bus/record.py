@@ -22,6 +22,7 @@ FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
 
 FLAGS_KNOWN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
 
+
 def check_host(host: str, allow_remote: bool) -> str:
     """Resolve ``host`` to an IP literal; refuse anything but loopback unless ``allow_remote``."""
     if host in ("", "localhost"):
@@ -39,6 +40,7 @@ def check_host(host: str, allow_remote: bool) -> str:
             "127.0.0.1:PORT (the command line has no way to expose it; from Python, allow_remote=True does)"
         )
     return str(addr)
+
 
 def parse_channel(channel: object, allow_remote: bool = False) -> tuple[str, int]:
     """``"127.0.0.1:PORT"`` (or ``"PORT"``) -> (host, port), checked."""
@@ -58,6 +60,7 @@ def parse_channel(channel: object, allow_remote: bool = False) -> tuple[str, int
         raise ConfigError(f"local bus port {port} is outside 1..65535; give the port `hil bus` printed")
     return check_host(host, allow_remote), port
 
+
 def pack(msg: can.Message, timestamp: float) -> bytes:
     if msg.is_fd or msg.dlc > 8 or len(msg.data) > 8:
         raise can.CanOperationError("the local bus carries classic CAN frames only (dlc <= 8, no CAN FD)")
@@ -71,6 +74,7 @@ def pack(msg: can.Message, timestamp: float) -> bytes:
         raise can.CanOperationError(f"arbitration ID {msg.arbitration_id:#x} does not fit its ID format")
     return RECORD.pack(timestamp, msg.arbitration_id, flags, msg.dlc, 0, bytes(msg.data))
 
+
 def record_ok(record: bytes | memoryview) -> bool:
     _, arb, flags, dlc, reserved, _ = RECORD.unpack(record)
     if flags & ~FLAGS_KNOWN or dlc > 8 or reserved:
@@ -82,6 +86,7 @@ NOTICE_ID = 0xFFFFFFFF
 NOTICE_FLAG = 0x80
 """A record from the broker with this ID and flag is a notice, not a frame: ``reserved`` bytes of UTF-8 text
 follow it. The broker sends one only to a client it refuses, just before it closes that connection."""
+
 
 def notice(text: str) -> bytes:
     raw = text.encode("utf-8")[:0xFFFF]

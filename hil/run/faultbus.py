@@ -46,6 +46,7 @@ class _Active:
             return t >= f.at + f.duration - 1e-9
         return self.done >= f.count
 
+
 class _Due:
     """Faults handed out when their time comes, so that a node's per-frame (per-sample) work depends on the
     faults active at the moment, not on how many are scheduled: a queue in time order and a cursor."""
@@ -68,8 +69,10 @@ class _Due:
         self.next_at = q[end].fault.at - 1e-9 if end < len(q) else math.inf
         return q[start:end]
 
+
 def _insert(active: list[_Active], a: _Active) -> None:
     bisect.insort(active, a, key=lambda x: x.rank)
+
 
 def _drop_spent(active: list[_Active], t: float) -> None:
     """Remove the faults at the head of ``active`` that will never be active again."""
@@ -78,6 +81,7 @@ def _drop_spent(active: list[_Active], t: float) -> None:
         k += 1
     if k:
         del active[:k]
+
 
 def _emulates_error_frames(bus: can.BusABC) -> bool:
     from hil.bus.local import LocalBus
@@ -88,6 +92,7 @@ def _emulates_error_frames(bus: can.BusABC) -> bool:
     except ImportError:  # pragma: no cover
         VirtualBus = ()  # type: ignore[assignment,misc]
     return isinstance(bus, (LocalBus, SimBus, VirtualBus))
+
 
 class FaultBus(can.BusABC):
     """Wraps a node's bus and applies that node's share of a :class:`FaultSchedule` to what it sends.
@@ -293,6 +298,7 @@ class FaultBus(can.BusABC):
             return
         super().shutdown()
         self.inner.shutdown()
+
 
 class SensorFaults:
     """The plant's sensor hook (``PlantNode.sensor_hook``): stuck, bias, noise, drift on one reading.

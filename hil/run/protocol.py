@@ -11,6 +11,7 @@ rebuilt; anything else arrives as a :class:`~hil.errors.BusError` naming its typ
 from __future__ import annotations
 
 import importlib
+import multiprocessing
 import queue
 import time
 from collections.abc import Callable, Sequence
@@ -21,7 +22,7 @@ from typing import Any
 from hil.errors import BusError, HilError
 from hil.run import interrupts
 
-__all__ = ["ChildError", "ChildMessage", "Kind", "wait_for"]
+__all__ = ["ChildError", "ChildMessage", "Kind", "Signals", "wait_for"]
 
 
 class Kind(StrEnum):
@@ -75,6 +76,24 @@ class ChildMessage:
     @classmethod
     def failed(cls, role: str, pid: int, err: BaseException) -> ChildMessage:
         return cls(Kind.ERROR, role, pid, ChildError.of(err))
+
+
+@dataclass
+class Signals:
+    """What a runner shares with its children (a "spawn" context's): the report queue, the events that start
+    and stop them, and the common start instant (``perf_counter_ns``), set once everyone is ready."""
+
+    ctx: Any
+    q: Any
+    go: Any
+    stop: Any
+    broker_stop: Any
+    start_ns: Any
+
+    @classmethod
+    def make(cls) -> Signals:
+        ctx = multiprocessing.get_context("spawn")
+        return cls(ctx, ctx.Queue(), ctx.Event(), ctx.Event(), ctx.Event(), ctx.Value("q", 0))
 
 
 def wait_for(q: Any, procs: Sequence[Any], kind: Kind, roles: set[str], timeout: float,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
 import queue
 import signal
@@ -19,7 +18,7 @@ from hil.run.buses import BusSpec
 from hil.run.children import RunOptions, node_main, recorder_main, serve_in_process
 from hil.run.interrupts import sigterm_as_interrupt
 from hil.run.outputs import merge_fault_logs, merge_reports, read_fault_log
-from hil.run.protocol import ChildMessage, Kind
+from hil.run.protocol import ChildMessage, Kind, Signals
 from hil.run.protocol import wait_for as protocol_wait_for
 from hil.run.settings import READY_TIMEOUT_S, START_DELAY_S
 from hil.sim.kernel import Schedule
@@ -96,10 +95,8 @@ def run_realtime(
     for old in out_dir.glob("faults*.jsonl"):
         old.unlink()
     duration = sc.duration if duration is None else duration
-    ctx = multiprocessing.get_context("spawn")
-    q: Any = ctx.Queue()
-    go, stop, broker_stop = ctx.Event(), ctx.Event(), ctx.Event()
-    start_ns: Any = ctx.Value("q", 0)
+    sig = Signals.make()  # the queue, the start/stop events and the start instant shared with the children
+    ctx, q, go, stop, broker_stop, start_ns = sig.ctx, sig.q, sig.go, sig.stop, sig.broker_stop, sig.start_ns
     procs: list[Any] = []
     results: dict[str, Any] = {}
     pids: dict[str, int] = {"runner": os.getpid()}

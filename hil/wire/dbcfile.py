@@ -15,6 +15,7 @@ from hil.wire import e2e
 E2E_SIGNALS: dict[str, tuple[int, int]] = {"AliveCounter": (52, 4), "Crc": (56, 8)}
 """E2E trailer signals and their (start bit, length); the layout :mod:`hil.wire.e2e` implements."""
 
+
 def _channels(template: tuple[str, ...], channels: tuple[int, ...]) -> tuple[str, ...]:
     return tuple(f"{name}{ch}" for ch in channels for name in template)
 
@@ -38,12 +39,15 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
 
 _FIX = "or use the packaged dbc/brake_hil.dbc"
 
+
 def default_dbc_path() -> Path:
     """Path of the DBC shipped in the ``dbc`` package."""
     return Path(str(importlib.resources.files("dbc").joinpath("brake_hil.dbc")))
 
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
+
 
 def load_database(path: str | os.PathLike[str] | None = None, max_bytes: int = 10 * 1024 * 1024) -> Database:
     """Load and validate a DBC file (the packaged one by default).
@@ -93,6 +97,7 @@ def load_database(path: str | os.PathLike[str] | None = None, max_bytes: int = 1
         raise DbcError(f"{source}: not a CAN database; give a .dbc file {_FIX}")
     validate_database(db, str(source))
     return db
+
 
 def structure_problems(db: Database, source: str) -> list[str]:
     """Problems that would make frames ambiguous or the compiled codec wrong, for any database."""
@@ -145,8 +150,10 @@ def structure_problems(db: Database, source: str) -> list[str]:
         problems.extend(_e2e_problems(msg, where))
     return problems
 
+
 def raw_limits(length: int, signed: bool) -> tuple[int, int]:
     return (-(1 << (length - 1)), (1 << (length - 1)) - 1) if signed else (0, (1 << length) - 1)
+
 
 def _range_problems(sig: cantools.database.can.Signal, at: str) -> list[str]:
     if sig.scale == 0:
@@ -163,6 +170,7 @@ def _range_problems(sig: cantools.database.can.Signal, at: str) -> list[str]:
                 f"({raw_lo}..{raw_hi}); narrow the range or widen the signal"
             )
     return problems
+
 
 def _e2e_problems(msg: Message, where: str) -> list[str]:
     if not msg.cycle_time:
@@ -184,6 +192,7 @@ def _e2e_problems(msg: Message, where: str) -> list[str]:
     if msg.length != e2e.FRAME_LENGTH:
         problems.append(f"{where} is periodic and E2E-protected, so its DLC must be 8, not {msg.length}")
     return problems
+
 
 def validate_database(db: Database, source: str = "<dbc>") -> None:
     """Check ``db`` describes this project's bus; raise :class:`DbcError` naming the first problem found.
@@ -209,6 +218,7 @@ def validate_database(db: Database, source: str = "<dbc>") -> None:
                 f'BA_ "GenMsgCycleTime" BO_ {msg.frame_id} <ms>;'
             )
     raise_first(problems)
+
 
 def raise_first(problems: list[str]) -> None:
     if problems:
