@@ -116,7 +116,6 @@ def test_run_over_local_bus(tmp_path: Path) -> None:
 
 @pytest.mark.realtime
 @pytest.mark.vcan
-@pytest.mark.skipif(not VCAN, reason="needs SocketCAN vcan0 (`hil vcan` prints how to create it)")
 def test_run_over_vcan(tmp_path: Path) -> None:
     summary = _run(tmp_path, "-i", "socketcan", "-c", "vcan0")
     assert summary["bus"]["interface"] == "socketcan"

@@ -32,7 +32,9 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--controller", default="smc-lpd", help="controller name or 'all' (default: smc-lpd)")
     scenario_options(p, "seconds to run (default: the scenario's duration)")
     p.add_argument("--out", default="hil-run", help="output directory (default: ./hil-run)")
-    p.add_argument("--lockstep", action="store_true", help="one process, virtual bus, simulated time")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time: one process on a virtual bus, or, with bus options (--bus local, -i, -c), "
+                        "recorder, ECU and plant as separate processes over that bus")
     p.add_argument("--faults", metavar="FILE",
                    help="fault schedule (TOML, or YAML with pyyaml); see docs/reliability.md")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -59,13 +61,13 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     if duration < MIN_RUN_S:
         raise ConfigError(f"--duration {duration:g}: a run needs at least {MIN_RUN_S:g} s (the ECU has to see "
                           "valid pressures and demand before it controls), e.g. --duration 6")
-    if args.lockstep and (args.interface or args.channel or args.bus != "auto" or args.bitrate is not None):
-        raise ConfigError("--lockstep runs on its own virtual bus; drop --bus/-i/-c/-b or drop --lockstep")
+    # --lockstep alone: one process on its own virtual bus; with bus options: separate processes over that bus
+    over_bus = bool(args.interface or args.channel or args.bus != "auto" or args.bitrate is not None)
     dbc = dbc_path(args)
     faults = fault_schedule(args, dbc)
     params = gains_from_args(args, controllers)
     table, table_source = table_from_args(args, sc.channels)
-    spec = None if args.lockstep else bus_spec(args, may_start_broker=True)
+    spec = None if args.lockstep and not over_bus else bus_spec(args, may_start_broker=True)
     if spec is not None and spec.kind != "local":
         # a bus that cannot be opened (no vcan0, an unplugged adapter) is one line now, not three failed children;
         # the local bus is left out: a test connection would count as a client of the run

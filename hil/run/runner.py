@@ -78,8 +78,13 @@ def _analyse_job(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], m
     return name, entry, info
 
 
-def _lockstep_sim(job: tuple[Scenario, str, Path, Any, float, str, RunOptions]) -> dict[str, Any]:
+def _lockstep_sim(job: tuple[Scenario, str, Path, Any, float, str, RunOptions], spec: BusSpec | None = None
+                  ) -> dict[str, Any]:
     sc, name, run_dir, table, duration, _, opts = job
+    if spec is not None:  # over a real bus: recorder, ECU and plant in their own processes
+        from hil.run.lockstep_procs import run_lockstep_processes
+
+        return run_lockstep_processes(sc, name, run_dir, spec, table, duration, options=opts)
     return run_lockstep(sc, name, run_dir, table, duration, faults=opts.faults, dbc=opts.dbc, params=opts.params)
 
 
@@ -196,7 +201,7 @@ def run(
             summary.setdefault("cleanup", []).extend(info["cleanup"])
 
     try:
-        if lockstep and len(jobs) > 1 and (os.cpu_count() or 1) > 1:
+        if lockstep and spec is None and len(jobs) > 1 and (os.cpu_count() or 1) > 1:
             # independent simulated-time runs: one per core (fork: nothing to re-import, no threads to copy)
             import concurrent.futures
             import multiprocessing
@@ -223,7 +228,7 @@ def run(
         elif lockstep:
             for j in jobs:
                 sim0 = time.perf_counter()
-                info = _lockstep_sim(j)
+                info = _lockstep_sim(j, spec)
                 sim_wall += time.perf_counter() - sim0
                 entry, extra = _safe_analyse(j[0], j[1], j[2], info, j[5], dbc_path)
                 record(j[1], entry, info, extra)

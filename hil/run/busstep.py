@@ -1,0 +1,209 @@
+"""Lockstep across processes: plant, ECU and recorder apart, over any python-can bus, in simulated time.
+
+The in-process lockstep (:mod:`hil.run.lockstep`) runs the kernel's order (:mod:`hil.sim.kernel`) in one loop.
+Here each node has its own process (or machine), and the order is kept by the sync frames of
+:mod:`hil.wire.sync` on the bus itself; no process reads a clock to decide anything:
+
+* the rig, at the first tick of each ECU period, waits for the ECU's ``LockstepStep`` of that period, then runs
+  the tick, then sends ``LockstepTick(k)``; between periods it does not wait at all;
+* the ECU, before step ``j`` (tick ``k = j * every``), waits for ``LockstepTick(k - 1)``: it then holds exactly
+  what the plant published up to the end of the tick before, as in the kernel; it steps, then sends
+  ``LockstepStep(j)``;
+* the recorder writes every other frame, stamped with simulated time, and stops at the rig's END.
+
+Every received frame is stamped with the simulated time of the tick it belongs to (what came after
+``LockstepTick(k - 1)`` belongs to tick ``k``), so the nodes and the log see the timestamps of the in-process
+lockstep and, for one seed, the same frames byte for byte. The sync frames never reach a node or the log.
+
+Start: the rig sends ``HELLO`` every 0.1 s until the ECU's step 0 arrives; the ECU waits for a HELLO. The
+recorder must be on the bus before either starts (``hil run`` starts it first and waits for it). A missing peer,
+a lost sync frame or a malformed one stops the waiting side with a clear error after ``timeout`` wall seconds:
+the only use of a clock here is to not wait forever.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import can
+
+from hil.errors import BusError
+from hil.wire import sync
+
+__all__ = ["Link", "LinkBus", "ecu_lockstep", "plant_lockstep", "record_lockstep"]
+
+HELLO_EVERY_S = 0.1
+
+
+class Link:
+    """One process's end of the lockstep protocol on a python-can bus.
+
+    Frames read from the bus go through :meth:`take`: sync frames update what the peers have done, every other
+    frame is stamped with :attr:`stamp` (simulated seconds) and queued for the node (:meth:`bus`).
+    """
+
+    def __init__(self, raw: can.BusABC, tick: float, *, timeout: float = 30.0, follow_ticks: bool = True) -> None:
+        self.raw = raw
+        self.tick = tick
+        self.timeout = timeout
+        self.follow_ticks = follow_ticks  # stamp = the time of the tick after the newest LockstepTick
+        self.queue: deque[can.Message] = deque()
+        self.stamp = 0.0
+        self.tick_done = -1
+        self.step_done = -1
+        self.hello = False
+        self.end_tick: int | None = None
+        self.sync_frames = 0
+        self.sync_gaps = 0  # sync indices that never arrived (a lost frame)
+        self.sent_sync = 0
+
+    def take(self, msg: can.Message) -> None:
+        fid = msg.arbitration_id
+        if fid in sync.SYNC_IDS and not msg.is_extended_id and not msg.is_error_frame:
+            s = sync.decode(fid, bytes(msg.data))
+            self.sync_frames += 1
+            if s.hello:
+                self.hello = True
+                return
+            if fid == sync.TICK_ID:
+                if s.index > self.tick_done + 1:
+                    self.sync_gaps += s.index - self.tick_done - 1
+                self.tick_done = max(self.tick_done, s.index)
+                if s.end:
+                    self.end_tick = s.index
+                if self.follow_ticks:
+                    self.stamp = (self.tick_done + 1) * self.tick
+            else:
+                if s.index > self.step_done + 1:
+                    self.sync_gaps += s.index - self.step_done - 1
+                self.step_done = max(self.step_done, s.index)
+            return
+        msg.timestamp = self.stamp
+        self.queue.append(msg)
+
+    def pump(self, done: Callable[[], bool], what: str, timeout: float | None = None, *,
+             soft: bool = False) -> bool:
+        """Read the bus until ``done()``; after ``timeout`` wall seconds raise BusError (``soft``: return False)."""
+        limit = self.timeout if timeout is None else timeout
+        deadline = time.monotonic() + limit
+        recv = self.raw.recv
+        while not done():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                if soft:
+                    return False
+                raise BusError(f"lockstep: {what} did not come within {limit:g} s; is the other side running, "
+                               "on this bus, with the same DBC? (a lost sync frame stops the run here too)")
+            msg = recv(min(left, 0.5))
+            if msg is not None:
+                self.take(msg)
+        return True
+
+    def send_sync(self, frame_id: int, index: int, flags: int = 0) -> None:
+        msg = can.Message(arbitration_id=frame_id, data=sync.encode(index, flags), is_extended_id=False,
+                          timestamp=self.stamp)
+        self.raw.send(msg)
+        self.sent_sync += 1
+
+    def bus(self) -> LinkBus:
+        return LinkBus(self)
+
+    def report(self) -> dict[str, Any]:
+        return {"sync_frames_received": self.sync_frames, "sync_frames_sent": self.sent_sync,
+                "sync_gaps": self.sync_gaps, "tick_done": self.tick_done, "step_done": self.step_done}
+
+
+class LinkBus(can.BusABC):
+    """The node's bus in a cross-process lockstep run: it sends to the real bus and receives what the link
+    queued (never waits: the driver has read everything the schedule says must be there)."""
+
+    def __init__(self, link: Link, **kwargs: Any) -> None:
+        self._link = link
+        self.channel_info = f"lockstep over {getattr(link.raw, 'channel_info', 'a bus')}"
+        super().__init__(channel="lockstep", **kwargs)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._link.raw.send(msg, timeout)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        q = self._link.queue
+        return q.popleft() if q else None
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        q = self._link.queue
+        return (q.popleft() if q else None), False
+
+    def shutdown(self) -> None:
+        super().shutdown()  # the raw bus belongs to whoever opened it
+
+
+def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, every: int, *,
+                   hello_timeout: float | None = None) -> None:
+    """The rig's side: ``step(k, t)`` runs plant tick ``k``; waits for the ECU where the kernel says it must."""
+    link.follow_ticks = False
+    limit = link.timeout if hello_timeout is None else hello_timeout
+    deadline = time.monotonic() + limit
+    while link.step_done < 0:  # HELLO until the ECU's step 0 is in
+        if time.monotonic() > deadline:
+            raise BusError(f"lockstep: no ECU answered the rig's hello within {limit:g} s; start `hil ecu "
+                           "--lockstep` on the same bus (and the recorder before both)")
+        link.send_sync(sync.TICK_ID, 0, sync.HELLO)
+        link.pump(lambda: link.step_done >= 0, "", HELLO_EVERY_S, soft=True)
+    tick = link.tick
+    for k in range(ticks):
+        t = k * tick
+        link.stamp = t
+        if k % every == 0 and k > 0:
+            j = k // every
+            link.pump(lambda j=j: link.step_done >= j, f"the ECU's step {j} (LockstepStep)")  # type: ignore[misc]
+        step(k, t)
+        link.send_sync(sync.TICK_ID, k, sync.END if k == ticks - 1 else 0)
+
+
+def ecu_lockstep(link: Link, step: Callable[[int, float], None], every: int, *,
+                 hello_timeout: float | None = None) -> int:
+    """The ECU's side: ``step(j, t)`` runs control step ``j``; returns the steps run (until the rig's END)."""
+    link.pump(lambda: link.hello or link.tick_done >= 0, "the rig's HELLO",
+              link.timeout if hello_timeout is None else hello_timeout)
+    tick = link.tick
+    j = 0
+    while True:
+        k = j * every
+        if k > 0:
+            link.pump(lambda k=k: link.tick_done >= k - 1 or link.end_tick is not None,  # type: ignore[misc]
+                      f"the rig's tick {k - 1} (LockstepTick)")
+            if link.end_tick is not None and k > link.end_tick:
+                return j
+        link.stamp = k * tick
+        step(j, k * tick)
+        link.send_sync(sync.STEP_ID, j)
+        j += 1
+
+
+def record_lockstep(link: Link, write: Callable[[can.Message], None], *,
+                    start_timeout: float | None = None) -> int:
+    """The recorder's side: every non-sync frame to ``write``, stamped; returns when the rig's END is in."""
+    q = link.queue
+    written = 0
+
+    def drain() -> bool:
+        nonlocal written
+        while q:
+            write(q.popleft())
+            written += 1
+        return link.end_tick is not None
+
+    # the first frame may be a while: the other processes are being started
+    link.pump(lambda: bool(q) or link.hello or link.sync_frames > 0, "the first frame of the run",
+              start_timeout)
+    while True:
+        if drain():
+            return written
+        msg = link.raw.recv(0.0)
+        if msg is not None:
+            link.take(msg)
+            continue
+        link.pump(lambda: bool(q) or link.end_tick is not None, "the next frame (the rig's END never came)")

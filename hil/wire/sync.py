@@ -1,0 +1,60 @@
+"""The lockstep sync frames: how separate processes share simulated time over a real bus.
+
+Two harness frames, outside the DBC like the soak's sequence frames (the system under test never sees them):
+
+* ``LockstepTick`` (0x7F2), from the rig after all its frames of plant tick ``k``: "tick k is done";
+* ``LockstepStep`` (0x7F3), from the ECU after all its frames of control step ``j``: "step j is done".
+
+Payload, 8 bytes: ``uint32 index`` (little endian), ``uint8 flags`` (1 = HELLO: the rig is on the bus and waits
+for the ECU's step 0, index 0; 2 = END: tick ``index`` was the run's last), then three zero bytes. A frame with
+another length, unknown flags or non-zero padding is malformed: the receiver stops with a clear error rather
+than guess a time.
+
+Pure: no I/O.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+from hil.errors import BusError
+
+__all__ = ["END", "HELLO", "STEP_ID", "SYNC_IDS", "TICK_ID", "Sync", "decode", "encode"]
+
+TICK_ID = 0x7F2
+STEP_ID = 0x7F3
+SYNC_IDS = frozenset({TICK_ID, STEP_ID})
+HELLO = 1
+END = 2
+_FMT = struct.Struct("<IB3x")
+
+
+@dataclass(frozen=True)
+class Sync:
+    frame_id: int
+    index: int
+    flags: int
+
+    @property
+    def hello(self) -> bool:
+        return bool(self.flags & HELLO)
+
+    @property
+    def end(self) -> bool:
+        return bool(self.flags & END)
+
+
+def encode(index: int, flags: int = 0) -> bytes:
+    return _FMT.pack(index & 0xFFFFFFFF, flags)
+
+
+def decode(frame_id: int, data: bytes) -> Sync:
+    """The sync frame's content; :class:`BusError` naming what is wrong if it is malformed."""
+    if len(data) != 8 or any(data[5:]):
+        raise BusError(f"malformed lockstep sync frame {frame_id:#x}#{bytes(data).hex().upper()}: "
+                       "8 bytes with zero padding expected; is another program using IDs 0x7F2/0x7F3?")
+    index, flags = _FMT.unpack(bytes(data))
+    if flags & ~(HELLO | END):
+        raise BusError(f"lockstep sync frame {frame_id:#x} with unknown flags {flags:#x}")
+    return Sync(frame_id, index, flags)
