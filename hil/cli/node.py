@@ -34,6 +34,10 @@ def add_subparser(sub: Any) -> None:
                    help="ecu: start the scenario clock at the first valid EcuStatusA (default); now: at once")
     p.add_argument("--list-scenarios", action="store_true", help="list the built-in scenarios and exit")
     p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the plant side's faults apply")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time with `hil ecu --lockstep` (and `hil record --lockstep`) on the same bus")
+    p.add_argument("--wait-recorder", action="store_true",
+                   help="with --lockstep: also wait for `hil record --lockstep` each period (a log without loss)")
     bus_options(p)
     p.set_defaults(func=cmd_plant)
 
@@ -47,6 +51,8 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the ECU side's faults apply")
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time, paced by `hil plant --lockstep`'s sync frames; ends with the rig's run")
     bus_options(p)
     p.set_defaults(func=cmd_ecu)
 
@@ -76,6 +82,15 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
     faults = node_fault_schedule(args, dbc, role, sc.channels if role == "plant" else None)
     spec = bus_spec(args, may_start_broker=False)
     codec = Codec(load_database(dbc))
+    if getattr(args, "wait_recorder", False) and not args.lockstep:
+        raise ConfigError("--wait-recorder is for --lockstep runs; add --lockstep or drop it")
+    if args.lockstep:
+        if faults is not None:
+            raise ConfigError("--faults with --lockstep is not supported yet; drop one of them")
+        if role == "ecu" and duration is not None:
+            raise ConfigError("hil ecu --lockstep runs as long as the rig's run; drop --duration")
+        return _lockstep_node(role, args, spec, codec, sc if role == "plant" else None,
+                              duration, None if role == "plant" else (controllers[0], table, params))
     from hil.run.faultbus import FaultBus, SensorFaults
     from hil.run.faults import InjectionLog
 
@@ -156,6 +171,49 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         print(f"scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
         return 1
     return 1 if outages else 0
+
+
+def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, sc: Any, duration: float | None,
+                   ecu: tuple[str, Any, Any] | None) -> int:
+    """``hil plant/ecu --lockstep``: the node paced by the sync frames of :mod:`hil.run.busstep`."""
+    from hil.run.busstep import Link, ecu_lockstep, plant_lockstep
+    from hil.run.buses import open_bus
+    from hil.sim.kernel import Schedule
+
+    sched = Schedule.from_codec(codec)
+    node: Any
+    with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as raw:
+        link = Link(raw, sched.tick)
+        nbus = link.bus()
+        try:
+            if role == "plant":
+                from hil.nodes.rig import PlantNode
+
+                assert duration is not None
+                node = PlantNode(nbus, codec, sc, start_tick=0)
+                print(f"rig (lockstep): scenario {sc.name!r}, {duration:g} s simulated; waits for `hil ecu "
+                      f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
+                plant_lockstep(link, lambda k, t: node.step(t), sched.ticks(duration), sched.every,
+                               wait_recorder=args.wait_recorder)
+                count = {"ticks": node.ticks}
+            else:
+                from hil.nodes import EcuNode
+
+                assert ecu is not None
+                controller, table, params = ecu
+                node = EcuNode(nbus, codec, args.channels, controller, table=table, params=params)
+                print(f"ecu (lockstep): {controller}, {args.channels} channel(s); waits for `hil plant "
+                      f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
+                count = {"steps": ecu_lockstep(link, lambda j, t: node.step(t), sched.every)}
+        finally:
+            nbus.shutdown()
+    stats: dict[str, Any] = {"mode": "lockstep", **count, "node": dict(node.stats), "e2e": node.e2e_summary(),
+                             "safety": node.safety(), "link": link.report()}
+    print(json.dumps(stats, indent=2))
+    if link.sync_gaps:
+        print(f"{link.sync_gaps} lockstep sync frame(s) were lost on the bus", file=sys.stderr)
+        return 1
+    return 0
 
 
 @term_as_interrupt

@@ -16,6 +16,9 @@ def add_subparser(sub: Any) -> None:
     p = sub.add_parser("record", help="write every frame on a bus to a candump -L log until Ctrl-C")
     p.add_argument("--out", default="candump.log", help="log file (default: ./candump.log)")
     p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="a lockstep run's log: simulated timestamps, sync frames left out, ends with the rig's run")
+    p.add_argument("--dbc", help="DBC file of the run (--lockstep takes the plant's tick from it)")
     bus_options(p)
     p.set_defaults(func=cmd_record)
 
@@ -34,6 +37,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.parent and not out.parent.exists():
         raise ConfigError(f"--out {out}: directory {out.parent} does not exist; create it first")
+    if args.lockstep:
+        if duration is not None:
+            raise ConfigError("hil record --lockstep ends with the rig's run; drop --duration")
+        return _record_lockstep(args, spec, out)
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
         end = None if duration is None else time.monotonic() + duration
         from hil.bus.local import dead_reason
@@ -60,13 +67,63 @@ def cmd_record(args: argparse.Namespace) -> int:
                 writer.stop()
             except OSError as err:
                 failure = failure or ConfigError(f"--out {out}: the log could not be completed ({err.strerror or err})")
+        from hil.bus.kernel import socket_drops
+
+        drops = socket_drops(bus)
     print(f"{rec.frames} frames received -> {out}", file=sys.stderr)
     if failure is not None:
         raise failure
+    if drops:
+        print(f"the socket's receive queue overran: the kernel dropped {drops} frame(s) this recorder never saw; "
+              "the log has holes (a faster disk, or a larger net.core.rmem_default, helps)", file=sys.stderr)
+        return 1
     link = getattr(bus, "link_stats", None)
     stats = link() if callable(link) else {}
     if stats.get("outages"):
         print(f"the bus was lost {stats['outages']} time(s) for {stats.get('outage_s', 0):.3f} s in all: the log "
               "has a hole there (frames sent meanwhile were not recorded)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
+    import can
+
+    from hil.run.buses import open_bus
+    from hil.run.busstep import Link, record_lockstep
+    from hil.sim.kernel import Schedule
+    from hil.wire.codec import Codec, load_database
+
+    from hil.cli.common import dbc_path
+
+    sched = Schedule.from_codec(Codec(load_database(dbc_path(args))))
+    with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
+        try:
+            writer = can.CanutilsLogWriter(str(out), channel="vcan0")
+        except OSError as err:
+            raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
+
+        def write(msg: can.Message) -> None:
+            msg.channel = None
+            msg.is_rx = True
+            writer.on_message_received(msg)
+
+        link = Link(bus, sched.tick)
+        print(f"recording a lockstep run on {spec.describe()} -> {out}; start the rig and the ECU now",
+              file=sys.stderr, flush=True)
+        try:
+            frames = record_lockstep(link, write, sched.every, start_timeout=float("inf"))
+        finally:
+            writer.stop()
+        from hil.bus.kernel import socket_drops
+
+        drops = socket_drops(bus)
+    print(f"{frames} frames -> {out} (simulated time, {link.tick_done + 1} plant ticks)", file=sys.stderr)
+    if drops:
+        print(f"error: the kernel dropped {drops} frame(s) at this recorder's socket: the log has holes",
+              file=sys.stderr)
+        return 1
+    if link.sync_gaps:
+        print(f"error: {link.sync_gaps} lockstep sync frame(s) were lost: the log has holes", file=sys.stderr)
         return 1
     return 0

@@ -27,6 +27,7 @@ class RecorderNode:
         msg = self.bus.recv(timeout)
         while msg is not None:
             msg.channel = None  # the writer's default channel name (vcan0) for every frame
+            msg.is_rx = True  # received by the recorder (socketcan marks frames of this host as sent: T)
             self.writer.on_message_received(msg)
             for listener in self.extra:
                 listener.on_message_received(msg)

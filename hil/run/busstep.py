@@ -9,14 +9,17 @@ Here each node has its own process (or machine), and the order is kept by the sy
 * the ECU, before step ``j`` (tick ``k = j * every``), waits for ``LockstepTick(k - 1)``: it then holds exactly
   what the plant published up to the end of the tick before, as in the kernel; it steps, then sends
   ``LockstepStep(j)``;
-* the recorder writes every other frame, stamped with simulated time, and stops at the rig's END.
+* the recorder writes every other frame, stamped with simulated time, and stops at the rig's END; with
+  ``wait_recorder`` the rig also waits, at the first tick of each period, for the recorder's
+  ``LockstepRecorded`` of that period (its flow control: ``hil run`` always asks for it);
 
 Every received frame is stamped with the simulated time of the tick it belongs to (what came after
 ``LockstepTick(k - 1)`` belongs to tick ``k``), so the nodes and the log see the timestamps of the in-process
 lockstep and, for one seed, the same frames byte for byte. The sync frames never reach a node or the log.
 
-Start: the rig sends ``HELLO`` every 0.1 s until the ECU's step 0 arrives; the ECU waits for a HELLO. The
-recorder must be on the bus before either starts (``hil run`` starts it first and waits for it). A missing peer,
+Start: the rig sends ``HELLO`` every 0.1 s until the ECU's step 0 (and the recorder's first
+``LockstepRecorded``) arrive; the ECU and the recorder wait for a HELLO. The recorder must be on the bus before
+the rig starts (``hil run`` starts it first and waits for it). A missing peer,
 a lost sync frame or a malformed one stops the waiting side with a clear error after ``timeout`` wall seconds:
 the only use of a clock here is to not wait forever.
 """
@@ -54,6 +57,7 @@ class Link:
         self.stamp = 0.0
         self.tick_done = -1
         self.step_done = -1
+        self.recorded = -1
         self.hello = False
         self.end_tick: int | None = None
         self.sync_frames = 0
@@ -67,6 +71,9 @@ class Link:
             self.sync_frames += 1
             if s.hello:
                 self.hello = True
+                return
+            if fid == sync.RECORDED_ID:
+                self.recorded = max(self.recorded, s.index)
                 return
             if fid == sync.TICK_ID:
                 if s.index > self.tick_done + 1:
@@ -113,7 +120,8 @@ class Link:
 
     def report(self) -> dict[str, Any]:
         return {"sync_frames_received": self.sync_frames, "sync_frames_sent": self.sent_sync,
-                "sync_gaps": self.sync_gaps, "tick_done": self.tick_done, "step_done": self.step_done}
+                "sync_gaps": self.sync_gaps, "tick_done": self.tick_done, "step_done": self.step_done,
+                "recorded": self.recorded}
 
 
 class LinkBus(can.BusABC):
@@ -141,17 +149,23 @@ class LinkBus(can.BusABC):
 
 
 def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, every: int, *,
-                   hello_timeout: float | None = None) -> None:
-    """The rig's side: ``step(k, t)`` runs plant tick ``k``; waits for the ECU where the kernel says it must."""
+                   hello_timeout: float | None = None, wait_recorder: bool = False) -> None:
+    """The rig's side: ``step(k, t)`` runs plant tick ``k``; waits for the ECU (and with ``wait_recorder`` the
+    recorder) where the kernel says it must."""
     link.follow_ticks = False
     limit = link.timeout if hello_timeout is None else hello_timeout
     deadline = time.monotonic() + limit
-    while link.step_done < 0:  # HELLO until the ECU's step 0 is in
+
+    def joined() -> bool:
+        return link.step_done >= 0 and (not wait_recorder or link.recorded >= 0)
+
+    while not joined():  # HELLO until the ECU's step 0 (and the recorder) are in
         if time.monotonic() > deadline:
-            raise BusError(f"lockstep: no ECU answered the rig's hello within {limit:g} s; start `hil ecu "
-                           "--lockstep` on the same bus (and the recorder before both)")
+            who = "no ECU" if link.step_done < 0 else "no recorder"
+            raise BusError(f"lockstep: {who} answered the rig's hello within {limit:g} s; start `hil ecu "
+                           "--lockstep` (and `hil record --lockstep`, before the rig) on the same bus")
         link.send_sync(sync.TICK_ID, 0, sync.HELLO)
-        link.pump(lambda: link.step_done >= 0, "", HELLO_EVERY_S, soft=True)
+        link.pump(joined, "", HELLO_EVERY_S, soft=True)
     tick = link.tick
     for k in range(ticks):
         t = k * tick
@@ -159,6 +173,9 @@ def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, e
         if k % every == 0 and k > 0:
             j = k // every
             link.pump(lambda j=j: link.step_done >= j, f"the ECU's step {j} (LockstepStep)")  # type: ignore[misc]
+            if wait_recorder:
+                link.pump(lambda j=j: link.recorded >= j,  # type: ignore[misc]
+                          f"the recorder's acknowledgement of step {j} (LockstepRecorded)")
         step(k, t)
         link.send_sync(sync.TICK_ID, k, sync.END if k == ticks - 1 else 0)
 
@@ -183,17 +200,30 @@ def ecu_lockstep(link: Link, step: Callable[[int, float], None], every: int, *,
         j += 1
 
 
-def record_lockstep(link: Link, write: Callable[[can.Message], None], *,
-                    start_timeout: float | None = None) -> int:
-    """The recorder's side: every non-sync frame to ``write``, stamped; returns when the rig's END is in."""
+def record_lockstep(link: Link, write: Callable[[can.Message], None], every: int, *,
+                    start_timeout: float | None = None, acknowledge: bool = True,
+                    flush: Callable[[], None] | None = None) -> int:
+    """The recorder's side: every non-sync frame to ``write``, stamped; returns when the rig's END is in.
+
+    ``acknowledge``: send ``LockstepRecorded(j)`` once everything before step ``j`` is written (the rig started
+    with ``wait_recorder`` waits for it; one started without ignores it). ``flush`` is called before each."""
     q = link.queue
     written = 0
+    acked = -1
 
     def drain() -> bool:
-        nonlocal written
+        nonlocal written, acked
         while q:
             write(q.popleft())
             written += 1
+        if acknowledge and link.hello:
+            # everything of ticks <= tick_done is in; step j starts at tick j * every
+            j = (link.tick_done + 1) // every
+            if j > acked:
+                if flush is not None:
+                    flush()
+                link.send_sync(sync.RECORDED_ID, j)
+                acked = j
         return link.end_tick is not None
 
     # the first frame may be a while: the other processes are being started
@@ -206,4 +236,5 @@ def record_lockstep(link: Link, write: Callable[[can.Message], None], *,
         if msg is not None:
             link.take(msg)
             continue
-        link.pump(lambda: bool(q) or link.end_tick is not None, "the next frame (the rig's END never came)")
+        link.pump(lambda: bool(q) or link.end_tick is not None or (link.tick_done + 1) // every > acked,
+                  "the next frame (the rig's END never came)")

@@ -176,7 +176,12 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
                         idle_since = time.monotonic()
             finally:
                 writer.stop()  # flushes and closes the log
+            from hil.bus.kernel import socket_drops
+
+            drops = socket_drops(bus)
         result: dict[str, Any] = {"frames": rec.frames}
+        if drops is not None:
+            result["kernel_drops"] = drops
         if checker is not None:
             result["sequence"] = checker.result()
         q.put(ChildMessage(Kind.DONE, "recorder", os.getpid(), result))

@@ -53,14 +53,20 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
 
                 def write(msg: can.Message) -> None:
                     msg.channel = None
+                    msg.is_rx = True  # received, as the in-process recorder writes it (socketcan says T)
                     writer.on_message_received(msg)
 
                 q.put(ChildMessage(Kind.READY, role, pid))
                 try:
-                    frames = record_lockstep(link, write, start_timeout=READY_TIMEOUT_S + timeout)
+                    frames = record_lockstep(link, write, sched.every, start_timeout=READY_TIMEOUT_S + timeout)
                 finally:
                     writer.stop()
-                q.put(ChildMessage(Kind.DONE, role, pid, {"frames": frames, "link": link.report()}))
+                from hil.bus.kernel import socket_drops
+
+                done: dict[str, Any] = {"frames": frames, "link": link.report()}
+                if (drops := socket_drops(raw)) is not None:
+                    done["kernel_drops"] = drops
+                q.put(ChildMessage(Kind.DONE, role, pid, done))
                 return
             node: Any
             if role == "plant":
@@ -69,7 +75,7 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
                 node = PlantNode(link.bus(), codec, sc, start_tick=0)
                 q.put(ChildMessage(Kind.READY, role, pid))
                 try:
-                    plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every)
+                    plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every, wait_recorder=True)
                 finally:
                     node.bus.shutdown()
                 count = {"ticks": node.ticks}
@@ -190,8 +196,7 @@ def run_lockstep_processes(sc: Scenario, controller: str, out_dir: Path, spec: B
         },
         "pids": pids,
         "bus": bus_info,
-        "recorder": {"frames": results.get("recorder", {}).get("frames", 0),
-                     "link": results.get("recorder", {}).get("link")},
+        "recorder": {k: v for k, v in results.get("recorder", {"frames": 0}).items()},
         "cleanup": notes,
         "problems": problems,
         "nodes": nodes,

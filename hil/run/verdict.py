@@ -9,7 +9,8 @@ less than :data:`MIN_FRACTION_FAILED` of the sensor frames the run should have p
 short of frames (below :data:`MIN_FRACTION`), a message's rate is off by more than :data:`RATE_TOL`, the
 sensor frame stream has a gap longer than one ECU period, the plant missed more than
 :data:`MAX_OVERRUN_FRACTION` of its deadlines, frames came from a sender that is not part of the run (IDs
-outside the DBC, extra bus clients, a flooding client), the broker dropped frames, a receiver saw frames
+outside the DBC, extra bus clients, a flooding client), the broker or the recorder's kernel socket dropped
+frames, a receiver saw frames
 lost, repeated, out of sequence or corrupted, or the ECU went to its safe state. With a fault schedule the
 last group is what the faults are for, so those checks are left out (and the summary says so).
 """
@@ -126,12 +127,16 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         degraded.append(entry["report_problem"])
     if entry.get("bad_frames"):
         degraded.append(f"{entry['bad_frames']} frame(s) in the log fail their CRC or cannot be decoded")
+    drops = int((info.get("recorder") or {}).get("kernel_drops", 0) or 0)
+    if drops:
+        degraded.append(f"the recorder's socket dropped {drops} frame(s): its receive queue overran (kernel count)")
     if realtime:
         plant = timing.get("plant", {})
         ticks = max(1, int(plant.get("ticks", 0) or expected))
         over = int(plant.get("overruns", 0) or 0)
-        if over > MAX_OVERRUN_FRACTION * ticks:
-            degraded.append(f"the plant missed {over} of {ticks} deadlines (limit {MAX_OVERRUN_FRACTION:.1%})")
+        if over > MAX_OVERRUN_FRACTION * (ticks + over):
+            degraded.append(f"the plant missed {over} of its {ticks + over} deadlines, ran {ticks} (limit "
+                            f"{MAX_OVERRUN_FRACTION:.1%})")
         broker = info.get("bus", {}).get("broker", {})
         if broker.get("frames_dropped"):
             degraded.append(f"the local bus dropped {broker['frames_dropped']} frame(s)")

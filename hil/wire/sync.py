@@ -1,9 +1,13 @@
 """The lockstep sync frames: how separate processes share simulated time over a real bus.
 
-Two harness frames, outside the DBC like the soak's sequence frames (the system under test never sees them):
+Three harness frames, outside the DBC like the soak's sequence frames (the system under test never sees them):
 
 * ``LockstepTick`` (0x7F2), from the rig after all its frames of plant tick ``k``: "tick k is done";
-* ``LockstepStep`` (0x7F3), from the ECU after all its frames of control step ``j``: "step j is done".
+* ``LockstepStep`` (0x7F3), from the ECU after all its frames of control step ``j``: "step j is done";
+* ``LockstepRecorded`` (0x7F4), from a recorder that asks the rig to wait for it: "everything up to the start
+  of step j is written" (index ``j``). This is the recorder's flow control: a passive reader that falls behind
+  loses frames at a full socket queue (measured in the UML guest: 113 frames in a 2 s run), one that the rig
+  waits for cannot.
 
 Payload, 8 bytes: ``uint32 index`` (little endian), ``uint8 flags`` (1 = HELLO: the rig is on the bus and waits
 for the ECU's step 0, index 0; 2 = END: tick ``index`` was the run's last), then three zero bytes. A frame with
@@ -20,11 +24,12 @@ from dataclasses import dataclass
 
 from hil.errors import BusError
 
-__all__ = ["END", "HELLO", "STEP_ID", "SYNC_IDS", "TICK_ID", "Sync", "decode", "encode"]
+__all__ = ["END", "HELLO", "RECORDED_ID", "STEP_ID", "SYNC_IDS", "TICK_ID", "Sync", "decode", "encode"]
 
 TICK_ID = 0x7F2
 STEP_ID = 0x7F3
-SYNC_IDS = frozenset({TICK_ID, STEP_ID})
+RECORDED_ID = 0x7F4
+SYNC_IDS = frozenset({TICK_ID, STEP_ID, RECORDED_ID})
 HELLO = 1
 END = 2
 _FMT = struct.Struct("<IB3x")
@@ -53,7 +58,7 @@ def decode(frame_id: int, data: bytes) -> Sync:
     """The sync frame's content; :class:`BusError` naming what is wrong if it is malformed."""
     if len(data) != 8 or any(data[5:]):
         raise BusError(f"malformed lockstep sync frame {frame_id:#x}#{bytes(data).hex().upper()}: "
-                       "8 bytes with zero padding expected; is another program using IDs 0x7F2/0x7F3?")
+                       "8 bytes with zero padding expected; is another program using IDs 0x7F2..0x7F4?")
     index, flags = _FMT.unpack(bytes(data))
     if flags & ~(HELLO | END):
         raise BusError(f"lockstep sync frame {frame_id:#x} with unknown flags {flags:#x}")
