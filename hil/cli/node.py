@@ -176,8 +176,8 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
 def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, sc: Any, duration: float | None,
                    ecu: tuple[str, Any, Any] | None) -> int:
     """``hil plant/ecu --lockstep``: the node paced by the sync frames of :mod:`hil.run.busstep`."""
-    from hil.run.busstep import Link, ecu_lockstep, plant_lockstep
     from hil.run.buses import open_bus
+    from hil.run.busstep import Link, ecu_lockstep, plant_lockstep
     from hil.sim.kernel import Schedule
 
     sched = Schedule.from_codec(codec)

@@ -89,12 +89,11 @@ def cmd_record(args: argparse.Namespace) -> int:
 def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
     import can
 
+    from hil.cli.common import dbc_path
     from hil.run.buses import open_bus
     from hil.run.busstep import Link, record_lockstep
     from hil.sim.kernel import Schedule
     from hil.wire.codec import Codec, load_database
-
-    from hil.cli.common import dbc_path
 
     sched = Schedule.from_codec(Codec(load_database(dbc_path(args))))
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
