@@ -115,7 +115,8 @@ def test_run_over_local_bus(tmp_path: Path) -> None:
 
 
 @pytest.mark.realtime
-@pytest.mark.vcan
+@pytest.mark.skipif(not VCAN, reason="a 1 kHz real-time run needs the host's own vcan0: in the user-mode Linux "
+                    "guest of the vcan tier every system call traps and the plant reached 442 Hz (measured)")
 def test_run_over_vcan(tmp_path: Path) -> None:
     summary = _run(tmp_path, "-i", "socketcan", "-c", "vcan0")
     assert summary["bus"]["interface"] == "socketcan"

@@ -4,7 +4,7 @@ with an account a person can act on."""
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -322,17 +322,20 @@ def _id_text(frame_id: int) -> str:
     return f"{frame_id:03X}"
 
 
-def assert_no_unknown_ids(log: Log) -> None:
-    """Assert every frame's ID is defined in the DBC."""
-    if not log.unknown_ids:
+def assert_no_unknown_ids(log: Log, allow: Iterable[int] = ()) -> None:
+    """Assert every frame's ID is defined in the DBC, or is one of ``allow`` (e.g. the lockstep sync frames
+    :data:`hil.wire.sync.SYNC_IDS` in a log that can-utils' candump took of a lockstep run)."""
+    allowed = set(allow)
+    unknown = [i for i in log.unknown_ids if i not in allowed]
+    if not unknown:
         return
     lines = []
     not_error = (log._flags & FLAG_ERROR) == 0
-    for frame_id in log.unknown_ids:
+    for frame_id in unknown:
         hits = np.flatnonzero((log._fid == frame_id) & not_error)
         lines.append(f"  ID {_id_text(frame_id)}: {len(hits)} frame(s), first at t={log._t[hits[0]]:.6f} s")
     raise AssertionError(
-        f"{log.path}: expected only IDs from the DBC, seen {len(log.unknown_ids)} unknown ID(s):\n"
+        f"{log.path}: expected only IDs from the DBC, seen {len(unknown)} unknown ID(s):\n"
         + "\n".join(lines)
     )
 

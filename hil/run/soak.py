@@ -78,6 +78,8 @@ def run_soak(duration: float, out: Path, controller: str = "smc-lpd", scenario_n
         "e2e": {role: rep.get("e2e") for role, rep in info.get("nodes", {}).items()},
         "safety": {role: rep.get("safety") for role, rep in info.get("nodes", {}).items()},
         "recorder_frames": info.get("recorder", {}).get("frames"),
+        "recorder_kernel_drops": info.get("recorder", {}).get("kernel_drops"),
+        "problems": info.get("problems", []),
         "log": str(out / "candump.log"),
     }
 
