@@ -168,7 +168,7 @@ def test_bus_choice(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:
     [
         ["run", "--controller", "nope"],
         ["run", "--duration", "-1"],
-        ["run", "--lockstep", "-i", "pcan"],
+        ["run", "--lockstep", "-i", "pcan", "--connect-timeout", "0"],  # a bus that cannot be opened
         ["run", "--scenario", "nope"],
         ["bus", "--port", "70000"],
     ],
@@ -178,3 +178,43 @@ def test_bad_options_exit_2(argv: list[str], capsys: pytest.CaptureFixture[str])
 
     assert main(argv) == 2
     assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_can_fd_frames_cross_the_local_bus_whole() -> None:
+    # python-can's conventions: is_fd, bitrate_switch, error_state_indicator; 0..64 bytes in the FD lengths
+    with Broker().start() as broker:
+        with can.Bus(interface=INTERFACE, channel=broker.channel, fd=True, data_bitrate=2_000_000) as a, \
+                can.Bus(interface=INTERFACE, channel=broker.channel, fd=True) as b:
+            sent = [
+                can.Message(arbitration_id=0x123, data=bytes(range(64)), is_fd=True, bitrate_switch=True,
+                            is_extended_id=False),
+                can.Message(arbitration_id=0x1ABCDE, data=bytes(range(12)), is_fd=True, error_state_indicator=True,
+                            is_extended_id=True),
+                can.Message(arbitration_id=0x7, data=b"\x01\x02", is_extended_id=False),  # classic among them
+            ]
+            for m in sent:
+                a.send(m)
+            got = [b.recv(2.0) for _ in sent]
+            for s, g in zip(sent, got):
+                assert g is not None
+                assert (g.arbitration_id, bytes(g.data), g.is_fd, g.bitrate_switch, g.error_state_indicator,
+                        g.is_extended_id) == (s.arbitration_id, bytes(s.data), s.is_fd, s.bitrate_switch,
+                                              s.error_state_indicator, s.is_extended_id)
+            with pytest.raises(can.CanOperationError, match="CAN FD frame carries"):
+                a.send(can.Message(arbitration_id=0x1, data=bytes(9), is_fd=True, is_extended_id=False))
+
+
+def test_receive_own_messages_echoes_in_bus_order() -> None:
+    with Broker().start() as broker:
+        with can.Bus(interface=INTERFACE, channel=broker.channel, receive_own_messages=True) as a, \
+                can.Bus(interface=INTERFACE, channel=broker.channel) as b:
+            time.sleep(0.1)
+            b.send(can.Message(arbitration_id=0x10, data=b"\x01", is_extended_id=False))
+            time.sleep(0.1)
+            a.send(can.Message(arbitration_id=0x20, data=b"\x02", is_extended_id=False))
+            first, second = a.recv(2.0), a.recv(2.0)
+            assert first is not None and first.arbitration_id == 0x10 and first.is_rx
+            assert second is not None and second.arbitration_id == 0x20 and not second.is_rx  # its own, echoed
+            other = b.recv(2.0)
+            assert other is not None and other.arbitration_id == 0x20 and other.is_rx  # others: a normal frame
+            assert b.recv(0.2) is None  # and b, without the option, never hears itself

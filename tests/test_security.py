@@ -190,11 +190,14 @@ def test_the_broker_sends_nothing_unasked_and_keeps_serving_others() -> None:
 
 
 def test_the_wire_has_no_room_for_configuration() -> None:
-    # a record is a frame and only a frame: any flag beyond extended/remote/error, a DLC over 8, a non-zero
-    # reserved field or an ID beyond its format disconnects the sender
+    # a record is a frame and only a frame: an unknown flag or a combination no frame has (BRS without FD), a
+    # length no frame has, a non-zero reserved field or an ID beyond its format disconnects the sender
     bad = [
-        RECORD.pack(0.0, 0x100, 0x08, 8, 0, bytes(8)),
+        RECORD.pack(0.0, 0x100, 0x20, 8, 0, bytes(8)),  # BRS without FD
+        RECORD.pack(0.0, 0x100, 0x80, 8, 0, bytes(8)),  # the notice flag from a client
         RECORD.pack(0.0, 0x100, 0x00, 9, 0, bytes(8)),
+        RECORD.pack(0.0, 0x100, 0x10, 9, 0, bytes(8)),  # CAN FD has no 9-byte frame
+        RECORD.pack(0.0, 0x100, 0x12, 8, 0, bytes(8)),  # CAN FD has no remote frame
         RECORD.pack(0.0, 0x100, 0x00, 8, 1, bytes(8)),
         RECORD.pack(0.0, 0x800, 0x00, 8, 0, bytes(8)),
     ]

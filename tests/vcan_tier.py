@@ -6,6 +6,7 @@ In the guest case the host session does not run their bodies: the first one due 
 host; the host then reports those outcomes as its own, test by test, so ``-m vcan`` shows the same ids pass, fail
 or skip as they did in the guest. A guest that dies, or a test it never reported, is a failure, never a skip.
 ``HIL_VCAN_GUEST=0`` turns the guest off (the tests then skip where the host has no vcan).
+``HIL_VCAN_REQUIRED=1`` (set by ``.ci/run``) turns a skip into a failure: CI must not pass without the tier.
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ class VcanTier:
         self.reason = ""
         self.kernel: Any = None
         self.delegated: list[pytest.Item] = []
+        self.failing: list[pytest.Item] = []
         self.results: dict[str, list[dict[str, Any]]] | None = None
         self.guest_seconds = 0.0
         self.guest_error: str | None = None
@@ -83,10 +85,17 @@ class VcanTier:
             return
         self.decide()
         if self.mode == "skip":
+            if os.environ.get("HIL_VCAN_REQUIRED") == "1":
+                self.failing = wanted
+                return
             for it in wanted:
                 it.add_marker(pytest.mark.skip(reason=self.reason))
         elif self.mode == "guest":
             self.delegated = wanted
+
+    def pytest_runtest_setup(self, item: pytest.Item) -> None:
+        if item in self.failing:
+            pytest.fail(f"HIL_VCAN_REQUIRED=1, but the vcan tier cannot run: {self.reason}", pytrace=False)
 
     def _run_guest(self) -> None:
         from hil.guest import uml

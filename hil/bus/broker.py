@@ -13,8 +13,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from hil.bus.record import RECORD, check_host, notice, record_ok
+from hil.bus.record import FLAG_ECHO, RECORD, check_host, notice, record_ok
 from hil.errors import BusError
+
+FLAGS_OFFSET = 12  #: byte of the flags in a record (after the float64 timestamp and the uint32 ID)
 
 MAX_CLIENTS = 16
 """Clients one broker serves at once; the next one is refused with a notice that says so."""
@@ -417,12 +419,18 @@ class Broker:
         stamp = self._clock()
         stamped = bytearray(buf[:whole])
         del buf[:whole]
+        echo: bytearray | None = None  # the sender's own records it asked back (receive_own_messages)
         for off in range(0, whole, size):
             if not record_ok(memoryview(stamped)[off : off + size]):
                 self.stats["bad_records"] += 1
                 self._drop(client, "malformed record")
                 return
             struct.pack_into("<d", stamped, off, stamp)
+            if stamped[off + FLAGS_OFFSET] & FLAG_ECHO:
+                if echo is None:
+                    echo = bytearray()
+                echo += stamped[off : off + size]
+                stamped[off + FLAGS_OFFSET] &= ~FLAG_ECHO & 0xFF  # the others receive it as a frame of the bus
         count = whole // size
         self.stats["frames_in"] += count
         client.info["frames_in"] += count
@@ -441,6 +449,9 @@ class Broker:
             self.stats["frames_out"] += count
             other.info["frames_out"] += count
             self._flush(other)
+        if echo is not None and len(client.outbuf) + len(echo) <= self.max_backlog:
+            client.outbuf += echo  # after the others' copies: the sender hears its frame once it is on the bus
+            self._flush(client)
 
     def _flush(self, client: _Client) -> None:
         if client.outbuf:

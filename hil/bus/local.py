@@ -16,14 +16,21 @@ passes ``allow_remote=True``, serves nothing but frames, and gives the client no
 server side: the wire carries fixed-size binary records (:data:`RECORD`) and nothing else, no pickle, no
 configuration, no file names.
 
-Wire record, little-endian, 24 bytes, the same in both directions::
+Wire record, little-endian, 80 bytes, the same in both directions, classic CAN and CAN FD alike::
 
     float64 timestamp   seconds since the epoch (the broker overwrites it with its receive time)
     uint32  arbitration_id
-    uint8   flags       bit 0 extended ID, bit 1 remote frame, bit 2 error frame; other bits must be 0
-    uint8   dlc         0..8 (classic CAN only)
+    uint8   flags       bit 0 extended ID, bit 1 remote frame, bit 2 error frame, bit 3 echo (the sender's own
+                        frame coming back: receive_own_messages), bit 4 CAN FD, bit 5 BRS, bit 6 ESI (FD only);
+                        bit 7 must be 0
+    uint8   length      data bytes: 0..8 classic, 0..8, 12, 16, 20, 24, 32, 48, 64 CAN FD
     uint16  reserved    0
-    8 bytes data        zero-padded beyond dlc
+    64 bytes data       zero-padded beyond length
+
+One size for every frame keeps the broker a relay of fixed records (it never parses a stream); 80 bytes
+instead of 24 costs nothing measurable on loopback. ``receive_own_messages=True`` (python-can's option): the
+sender marks its records with the echo bit and the broker sends each back to it, in bus order, stamped like
+everyone else's copy; the bus returns it with ``is_rx=False``, as SocketCAN does.
 
 A client that sends a malformed record is disconnected, and so is one that leaves an incomplete record
 waiting for more than a second (an HTTP request, a port scanner). A client that does not read its frames loses the
@@ -55,8 +62,12 @@ import can.util
 
 from hil.bus.broker import MAX_CLIENTS, MAX_RATE_FPS, STALL_TIMEOUT_S, Broker
 from hil.bus.record import (
+    FLAG_BRS,
+    FLAG_ECHO,
     FLAG_ERROR,
+    FLAG_ESI,
     FLAG_EXTENDED,
+    FLAG_FD,
     FLAG_REMOTE,
     INTERFACE,
     NOTICE_FLAG,
@@ -175,8 +186,9 @@ class LocalBus(can.BusABC):
                 f"reconnect_timeout={reconnect_timeout!r} must be a number of seconds >= 0"
             )
         # bitrate and similar options of real interfaces are accepted and ignored: the broker has no bit time.
-        kwargs.pop("bitrate", None)
-        kwargs.pop("receive_own_messages", None)
+        for option in ("bitrate", "data_bitrate", "fd"):  # FD frames always pass: the broker has no bit time
+            kwargs.pop(option, None)
+        self.receive_own_messages = bool(kwargs.pop("receive_own_messages", False))
         try:
             sock = socket.create_connection((host, port), timeout=connect_timeout)
         except OSError as err:
@@ -399,16 +411,20 @@ class LocalBus(can.BusABC):
                 del buf[: size + reserved]
                 continue
             del buf[:size]
+            fd = bool(flags & FLAG_FD)
             return can.Message(
                 timestamp=stamp,
                 arbitration_id=arb,
                 is_extended_id=bool(flags & FLAG_EXTENDED),
                 is_remote_frame=bool(flags & FLAG_REMOTE),
                 is_error_frame=bool(flags & FLAG_ERROR),
+                is_fd=fd,
+                bitrate_switch=fd and bool(flags & FLAG_BRS),
+                error_state_indicator=fd and bool(flags & FLAG_ESI),
                 dlc=dlc,
                 data=data8[:dlc],
                 channel=self.channel,
-                is_rx=True,
+                is_rx=not flags & FLAG_ECHO,
             )
         return None
 
@@ -487,7 +503,7 @@ class LocalBus(can.BusABC):
             del self._txbuf[:sent]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        record = pack(msg, msg.timestamp or time.time())
+        record = pack(msg, msg.timestamp or time.time(), echo=self.receive_own_messages)
         with self._lock:
             if self.dead is not None:
                 raise can.CanOperationError(self.dead)

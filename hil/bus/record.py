@@ -1,5 +1,5 @@
-"""The local bus's wire: the fixed 24-byte frame record, the notice record, the loopback-only channel string
-(the format: :mod:`hil.bus.local`)."""
+"""The local bus's wire: the fixed 80-byte frame record (classic CAN and CAN FD), the notice record, the
+loopback-only channel string (the format: :mod:`hil.bus.local`)."""
 
 from __future__ import annotations
 
@@ -15,12 +15,15 @@ from hil.errors import ConfigError
 INTERFACE = "hil-local"
 """The python-can interface name of :class:`LocalBus`."""
 
-RECORD = struct.Struct("<dIBBH8s")
-"""One frame on the wire; see the module docstring."""
+RECORD = struct.Struct("<dIBBH64s")
+"""One frame on the wire; see :mod:`hil.bus.local`'s docstring."""
 
 FLAG_EXTENDED, FLAG_REMOTE, FLAG_ERROR = 1, 2, 4
+FLAG_ECHO = 8  #: sender asks for its own frame back (receive_own_messages); set on that copy only
+FLAG_FD, FLAG_BRS, FLAG_ESI = 0x10, 0x20, 0x40
 
-FLAGS_KNOWN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR
+FLAGS_KNOWN = FLAG_EXTENDED | FLAG_REMOTE | FLAG_ERROR | FLAG_ECHO | FLAG_FD | FLAG_BRS | FLAG_ESI
+FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
 
 
 def check_host(host: str, allow_remote: bool) -> str:
@@ -61,23 +64,39 @@ def parse_channel(channel: object, allow_remote: bool = False) -> tuple[str, int
     return check_host(host, allow_remote), port
 
 
-def pack(msg: can.Message, timestamp: float) -> bytes:
-    if msg.is_fd or msg.dlc > 8 or len(msg.data) > 8:
-        raise can.CanOperationError("the local bus carries classic CAN frames only (dlc <= 8, no CAN FD)")
+def pack(msg: can.Message, timestamp: float, echo: bool = False) -> bytes:
+    """The record of ``msg``: classic (dlc <= 8) or CAN FD (``is_fd``: 0..64 bytes in the FD lengths, BRS, ESI)."""
+    if msg.is_fd:
+        length = len(msg.data)
+        if length not in FD_LENGTHS or msg.is_remote_frame:
+            raise can.CanOperationError(f"a CAN FD frame carries 0..8, 12, 16, 20, 24, 32, 48 or 64 bytes and no "
+                                        f"remote request, not {length} bytes")
+    elif msg.dlc > 8 or len(msg.data) > 8:
+        raise can.CanOperationError("a classic CAN frame carries at most 8 bytes; send CAN FD with is_fd=True")
+    else:
+        length = msg.dlc
     flags = (
         (FLAG_EXTENDED if msg.is_extended_id else 0)
         | (FLAG_REMOTE if msg.is_remote_frame else 0)
         | (FLAG_ERROR if msg.is_error_frame else 0)
+        | (FLAG_ECHO if echo else 0)
+        | ((FLAG_FD | (FLAG_BRS if msg.bitrate_switch else 0) | (FLAG_ESI if msg.error_state_indicator else 0))
+           if msg.is_fd else 0)
     )
     limit = 0x1FFFFFFF if msg.is_extended_id else 0x7FF
     if not 0 <= msg.arbitration_id <= limit:
         raise can.CanOperationError(f"arbitration ID {msg.arbitration_id:#x} does not fit its ID format")
-    return RECORD.pack(timestamp, msg.arbitration_id, flags, msg.dlc, 0, bytes(msg.data))
+    return RECORD.pack(timestamp, msg.arbitration_id, flags, length, 0, bytes(msg.data))
 
 
 def record_ok(record: bytes | memoryview) -> bool:
     _, arb, flags, dlc, reserved, _ = RECORD.unpack(record)
-    if flags & ~FLAGS_KNOWN or dlc > 8 or reserved:
+    if flags & ~FLAGS_KNOWN or reserved:
+        return False
+    if flags & FLAG_FD:
+        if dlc not in FD_LENGTHS or flags & FLAG_REMOTE:
+            return False
+    elif dlc > 8 or flags & (FLAG_BRS | FLAG_ESI):
         return False
     return arb <= (0x1FFFFFFF if flags & FLAG_EXTENDED else 0x7FF)
 
@@ -90,4 +109,4 @@ follow it. The broker sends one only to a client it refuses, just before it clos
 
 def notice(text: str) -> bytes:
     raw = text.encode("utf-8")[:0xFFFF]
-    return RECORD.pack(0.0, NOTICE_ID, NOTICE_FLAG, 0, len(raw), bytes(8)) + raw
+    return RECORD.pack(0.0, NOTICE_ID, NOTICE_FLAG, 0, len(raw), bytes(64)) + raw

@@ -38,6 +38,8 @@ def add_subparser(sub: Any) -> None:
                    help="simulated time with `hil ecu --lockstep` (and `hil record --lockstep`) on the same bus")
     p.add_argument("--wait-recorder", action="store_true",
                    help="with --lockstep: also wait for `hil record --lockstep` each period (a log without loss)")
+    p.add_argument("--sync-timeout", type=float, default=30.0,
+                   help="with --lockstep: seconds to wait for the other side's sync frame (default: 30)")
     bus_options(p)
     p.set_defaults(func=cmd_plant)
 
@@ -53,6 +55,8 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
     p.add_argument("--lockstep", action="store_true",
                    help="simulated time, paced by `hil plant --lockstep`'s sync frames; ends with the rig's run")
+    p.add_argument("--sync-timeout", type=float, default=30.0,
+                   help="with --lockstep: seconds to wait for the other side's sync frame (default: 30)")
     bus_options(p)
     p.set_defaults(func=cmd_ecu)
 
@@ -182,8 +186,10 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
 
     sched = Schedule.from_codec(codec)
     node: Any
+    if not (args.sync_timeout > 0):
+        raise ConfigError(f"--sync-timeout {args.sync_timeout}: give a positive number of seconds, e.g. 30")
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as raw:
-        link = Link(raw, sched.tick)
+        link = Link(raw, sched.tick, timeout=args.sync_timeout)
         nbus = link.bus()
         try:
             if role == "plant":

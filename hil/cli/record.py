@@ -19,6 +19,8 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="a lockstep run's log: simulated timestamps, sync frames left out, ends with the rig's run")
     p.add_argument("--dbc", help="DBC file of the run (--lockstep takes the plant's tick from it)")
+    p.add_argument("--sync-timeout", type=float, default=30.0,
+                   help="with --lockstep: seconds without a frame, once the run began, before giving up")
     bus_options(p)
     p.set_defaults(func=cmd_record)
 
@@ -107,7 +109,9 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
             msg.is_rx = True
             writer.on_message_received(msg)
 
-        link = Link(bus, sched.tick)
+        if not (args.sync_timeout > 0):
+            raise ConfigError(f"--sync-timeout {args.sync_timeout}: give a positive number of seconds, e.g. 30")
+        link = Link(bus, sched.tick, timeout=args.sync_timeout)
         print(f"recording a lockstep run on {spec.describe()} -> {out}; start the rig and the ECU now",
               file=sys.stderr, flush=True)
         try:

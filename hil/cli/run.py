@@ -62,7 +62,10 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
         raise ConfigError(f"--duration {duration:g}: a run needs at least {MIN_RUN_S:g} s (the ECU has to see "
                           "valid pressures and demand before it controls), e.g. --duration 6")
     # --lockstep alone: one process on its own virtual bus; with bus options: separate processes over that bus
-    over_bus = bool(args.interface or args.channel or args.bus != "auto" or args.bitrate is not None)
+    over_bus = bool(args.interface or args.channel or args.bus != "auto")
+    if args.lockstep and not over_bus and args.bitrate is not None:
+        raise ConfigError("-b with --lockstep alone: the in-process lockstep has its own virtual bus; name a bus "
+                          "(--bus local, -i, -c) to run the parts as processes over it, or drop -b")
     dbc = dbc_path(args)
     faults = fault_schedule(args, dbc)
     params = gains_from_args(args, controllers)

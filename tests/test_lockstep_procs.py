@@ -1,0 +1,165 @@
+"""Lockstep across processes over the local bus: the in-process lockstep's frames exactly, whoever starts first;
+a missing peer or a lost sync frame is an error, never a hang or a quiet log."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+
+from hil.errors import BusError
+from hil.run.busstep import Link
+from hil.wire import sync
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def hil(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], cwd=ROOT, env=ENV, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def start(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "hil.cli", *args], cwd=ROOT, env=ENV, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    out = tmp_path_factory.mktemp("inproc")
+    res = hil("run", "--lockstep", "--duration", "1.5", "--out", str(out), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    return (out / "candump.log").read_bytes()
+
+
+def payloads(log: bytes) -> list[tuple[str, str]]:
+    return [tuple(line.split()[2].split("#")) for line in log.decode().splitlines()]  # type: ignore[misc]
+
+
+def test_hil_run_lockstep_over_the_local_bus_gives_the_in_process_frames(tmp_path: Path, reference: bytes) -> None:
+    res = hil("run", "--lockstep", "--bus", "local", "--duration", "1.5", "--out", str(tmp_path), "--no-progress")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["timing"]["processes"] is True
+    pids = summary["pids"]
+    assert len({pids["plant"], pids["ecu"], pids["recorder"], pids["runner"]}) == 4  # four processes
+    log = (tmp_path / "candump.log").read_bytes()
+    assert payloads(log) == payloads(reference)  # the frames, byte for byte
+    assert log == reference  # and the simulated timestamps
+    print(f"cross-process lockstep, local bus: {summary['timing']['speedup']}x real time")
+
+
+@pytest.mark.parametrize("order", [("ecu", "plant"), ("plant", "ecu")])
+def test_parts_launched_apart_in_either_order_give_the_same_log(tmp_path: Path, reference: bytes,
+                                                               order: tuple[str, str]) -> None:
+    bus = start("bus")
+    procs: list[subprocess.Popen[str]] = [bus]
+    try:
+        assert bus.stdout is not None
+        channel = bus.stdout.readline().strip()
+        log = tmp_path / "log.txt"
+        common = ["--bus", "local", "-c", channel]
+        procs.append(start("record", "--lockstep", *common, "--out", str(log)))
+        time.sleep(1.0)  # the recorder must be on the bus before the rig starts
+        cmds = {"plant": ["plant", "--lockstep", "--wait-recorder", *common, "--duration", "1.5"],
+                "ecu": ["ecu", "--lockstep", *common, "--channels", "3"]}
+        first = start(*cmds[order[0]])
+        procs.append(first)
+        time.sleep(1.5)  # the first one waits for the other
+        second = start(*cmds[order[1]])
+        procs.append(second)
+        for p in procs[1:]:
+            p.wait(timeout=120)
+            assert p.returncode == 0, p.stderr.read() if p.stderr else ""
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    assert log.read_bytes() == reference
+
+
+def test_a_rig_without_an_ecu_says_so_after_the_timeout(tmp_path: Path) -> None:
+    bus = start("bus")
+    try:
+        assert bus.stdout is not None
+        channel = bus.stdout.readline().strip()
+        t0 = time.monotonic()
+        res = hil("plant", "--lockstep", "--bus", "local", "-c", channel, "--duration", "1", "--sync-timeout", "1.5")
+        assert time.monotonic() - t0 < 30
+    finally:
+        bus.kill()
+        bus.wait()
+    assert res.returncode == 2
+    assert "no ECU answered the rig's hello within 1.5 s" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("bad", ["abc", "nan", "-1", "0"])
+def test_a_bad_sync_timeout_is_one_line(bad: str) -> None:
+    res = hil("ecu", "--lockstep", "--bus", "local", "-c", "127.0.0.1:1", "--sync-timeout", bad)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "--sync-timeout" in res.stderr
+
+
+def test_lockstep_with_faults_over_a_bus_is_refused_with_the_way_out(tmp_path: Path) -> None:
+    faults = tmp_path / "f.toml"
+    faults.write_text('[[fault]]\nkind = "drop"\nmessage = "PlantPressures"\nat = 0.5\nduration = 0.1\n')
+    res = hil("run", "--lockstep", "--bus", "local", "--faults", str(faults), "--duration", "1", "--out",
+              str(tmp_path / "o"), "--no-progress")
+    assert res.returncode != 0 and "Traceback" not in res.stderr
+    assert "in-process lockstep" in res.stderr + res.stdout
+
+
+# --------------------------------------------------------------------------- the protocol, without processes
+
+
+class _Wire(can.BusABC):
+    def __init__(self, frames: list[can.Message]) -> None:
+        self.frames = frames
+        self.sent: list[can.Message] = []
+        super().__init__(channel="test")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (self.frames.pop(0) if self.frames else None), False
+
+
+def _tick(k: int, flags: int = 0) -> can.Message:
+    return can.Message(arbitration_id=sync.TICK_ID, data=sync.encode(k, flags), is_extended_id=False)
+
+
+def test_frames_are_stamped_with_the_tick_they_belong_to_and_lost_syncs_counted() -> None:
+    data = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False, timestamp=123.0)
+    wire = _Wire([_tick(0, sync.HELLO), data, _tick(0), can.Message(arbitration_id=0x100, data=bytes(8)),
+                  _tick(3)])
+    with wire:
+        link = Link(wire, 0.001, timeout=0.5)
+        link.pump(lambda: link.tick_done >= 3, "tick 3")
+        assert link.hello
+        stamps = [m.timestamp for m in link.queue]
+        assert stamps == [0.0, 0.001]  # before tick 0's sync: tick 0; after it: tick 1
+        assert link.sync_gaps == 2  # ticks 1 and 2 never came
+
+
+def test_a_peer_that_never_answers_is_a_bus_error_not_a_hang() -> None:
+    with _Wire([]) as wire:
+        link = Link(wire, 0.001, timeout=0.3)
+        t0 = time.monotonic()
+        with pytest.raises(BusError, match="did not come within 0.3 s"):
+            link.pump(lambda: link.step_done >= 0, "the ECU's step 0")
+        assert time.monotonic() - t0 < 5
+
+
+@pytest.mark.parametrize("payload", [bytes(7), bytes([0, 0, 0, 0, 0, 1, 0, 0]), bytes([0, 0, 0, 0, 0x80, 0, 0, 0])])
+def test_a_malformed_sync_frame_stops_the_run_with_what_is_wrong(payload: bytes) -> None:
+    with pytest.raises(BusError, match="sync frame"):
+        sync.decode(sync.TICK_ID, payload)
