@@ -84,8 +84,25 @@ def test_crc_depends_on_data_id() -> None:
 
 def test_wrong_length_is_never_ok() -> None:
     assert not e2e.crc_ok(0x100, bytes(7))
-    with pytest.raises(CodecError, match="8-byte payload"):
-        e2e.protect(0x100, bytearray(7), 0)
+    assert not e2e.crc_ok(0x100, bytes(9))  # neither classic nor a CAN FD length
+    for n in (7, 9, 13, 65):
+        with pytest.raises(CodecError, match="E2E trailer needs a payload of 8, 12, 16"):
+            e2e.protect(0x100, bytearray(n), 0)
+
+
+@pytest.mark.parametrize("length", e2e.E2E_LENGTHS)
+def test_the_trailer_ends_every_frame_length(length: int) -> None:
+    buf = bytearray(range(length))
+    e2e.protect(0x100, buf, 9)
+    assert e2e.counter_of(buf) == 9 and buf[-2] & 0x0F == (length - 2) & 0x0F  # the signals' nibble is kept
+    assert e2e.crc_ok(0x100, buf) and buf[-1] == e2e.profile11_crc(0x100, bytes(buf[:-1]))
+    for bit in range(8 * length):  # every single-bit flip is caught (CRC-8 detects all of them)
+        bad = bytearray(buf)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        assert not e2e.crc_ok(0x100, bad)
+    if length == 8:  # the classic layout is the documented one: counter in byte 6, CRC in byte 7
+        assert buf[e2e.COUNTER_BYTE] >> 4 == 9 and buf[e2e.CRC_BYTE] == buf[-1]
+    assert e2e.trailer_bits(length) == {"AliveCounter": (8 * length - 12, 4), "Crc": (8 * length - 8, 8)}
 
 
 @pytest.mark.parametrize("counter", [-1, 15, 16])

@@ -162,6 +162,26 @@ def test_lockstep_across_processes_over_vcan_is_the_in_process_lockstep(tmp_path
           f"({summary['timing']['wall_s']} s for 1.5 s)")
 
 
+def test_a_can_fd_run_over_vcan_is_the_in_process_fd_run(tmp_path: Path) -> None:
+    from hil.analysis.candump import load_log
+
+    hil("run", "--lockstep", "--dbc", "fd", "--duration", "1", "--out", str(tmp_path / "inproc"), "--no-progress")
+    witness = tmp_path / "witness.log"
+    with candump(witness):
+        res = hil("run", "--lockstep", "--dbc", "fd", "-i", "socketcan", "-c", "vcan0", "--duration", "1",
+                  "--out", str(tmp_path / "vcan"), "--no-progress")
+    summary = json.loads((tmp_path / "vcan" / "summary.json").read_text())
+    assert summary["status"] == "ok", (summary["problems"], res.stderr[-2000:])
+    assert summary["bus"].get("fd") is True  # opened with python-can's fd=True, from the DBC
+    ours = (tmp_path / "vcan" / "candump.log").read_bytes()
+    assert ours == (tmp_path / "inproc" / "candump.log").read_bytes()
+    fd_lines = [ln for ln in witness.read_text().splitlines() if " 100##" in ln]
+    assert len(fd_lines) == 1000 and all(len(ln.split("##")[1]) == 1 + 24 for ln in fd_lines)  # flags + 12 bytes
+    assert frames(witness, drop=sync.SYNC_IDS) == frames(tmp_path / "vcan" / "candump.log")
+    log = load_log(tmp_path / "vcan" / "candump.log", "fd")
+    assert len(log.messages("PlantPressures")) == 1000 and len(log.crc_failures) == 0
+
+
 def test_can_utils_witness_of_a_lockstep_run_agrees_frame_for_frame(tmp_path: Path) -> None:
     from hil.analysis.assertions import assert_no_error_frames, assert_no_unknown_ids, assert_signal_in_band
     from hil.analysis.candump import load_log

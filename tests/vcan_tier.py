@@ -43,7 +43,7 @@ def _try_create() -> bool:
         if not Path(f"/sys/class/net/{i}").exists():
             if subprocess.run(["ip", "link", "add", "dev", i, "type", "vcan"], capture_output=True).returncode:
                 return False
-        subprocess.run(["ip", "link", "set", "up", i], capture_output=True)
+        subprocess.run(["ip", "link", "set", i, "mtu", "72", "up"], capture_output=True)  # CAN FD
     return _have_interfaces()
 
 

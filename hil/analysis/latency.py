@@ -74,7 +74,7 @@ def frame_ids(codec: Codec) -> tuple[int, int]:
 
 def alive_counter(data: bytes | bytearray) -> int:
     """The E2E alive counter of a frame of this project (the high nibble of its counter byte)."""
-    return data[e2e.COUNTER_BYTE] >> 4
+    return e2e.counter_of(data)
 
 
 # ------------------------------------------------------------------------------------- what else ran

@@ -84,7 +84,11 @@ class Log:
         """Sorted IDs of frames the DBC does not define (extended ones with :data:`CAN_EFF_FLAG` set)."""
         self._fd_ix = np.flatnonzero((flags & FLAG_FD) != 0)
         lengths = np.array([codec.database.get_message_by_name(n).length for n in names] or [0])
-        special = (flags & (FLAG_FD | FLAG_REMOTE)) != 0
+        fd_msg = np.array([codec.is_fd(n) for n in names] or [False])
+        is_fd = (flags & FLAG_FD) != 0
+        # a frame decodes when its format is the DBC's (CAN FD for an FD message, classic otherwise) and its
+        # length is the message's; remote frames never do
+        special = ((flags & FLAG_REMOTE) != 0) | (is_fd != fd_msg[np.maximum(msg_of, 0)])
         bad = known & (special | (self._len != lengths[np.maximum(msg_of, 0)]))
         self._bad_ix = np.flatnonzero(bad)
         bad_fid = fid[self._bad_ix].astype(np.int64)
@@ -100,13 +104,24 @@ class Log:
             ix = np.flatnonzero(good & (msg_of == k))
             self._index[name] = ix
             if codec.has_e2e(name) and len(ix):
-                crc_bad.append(ix[~_crc_ok(codec.frame_id(name), self._rows[ix])])
+                crc_bad.append(ix[~_crc_ok(codec.frame_id(name), self._message_rows(name, ix))])
         self._crc_ix = np.sort(np.concatenate(crc_bad)) if crc_bad else np.empty(0, dtype=np.intp)
+
+    def _message_rows(self, name: str, ix: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
+        """(n, length) payload bytes of the decodable frames ``ix`` of message ``name``."""
+        length = self.codec.database.get_message_by_name(name).length
+        if self.codec.is_fd(name):
+            assert self._fd_row_of is not None
+            return self._fd_rows[self._fd_row_of[ix], :length]
+        return self._rows[ix, :length]
 
     def _reason(self, frame_id: int, kind: int, length: int) -> str:
         name = self.codec.name_of(frame_id)
-        if kind & FLAG_FD:
+        fd = name is not None and self.codec.is_fd(name)
+        if kind & FLAG_FD and not fd:
             return f"CAN FD frame; the DBC defines {name} as a classic CAN frame"
+        if fd and not kind & FLAG_FD:
+            return f"classic CAN frame; the DBC defines {name} as a CAN FD frame"
         if kind & FLAG_REMOTE:
             return "remote frame"
         try:
@@ -153,7 +168,8 @@ class Log:
 
     @property
     def fd_frames(self) -> Sequence[Frame]:
-        """CAN FD frames; never decoded (the DBC is classic CAN): among ``undecodable`` or ``unknown_ids``."""
+        """CAN FD frames; decoded where the DBC defines their message as CAN FD (e.g. dbc/brake_hil_fd.dbc),
+        else among ``undecodable`` or ``unknown_ids``."""
         return LazyFrames(self._fd_ix, self._frames_at)
 
     @property
@@ -196,11 +212,13 @@ class Log:
         if r is not None:
             out.append(Problem("out_of_order", r["first_line"], order_text(self), r["count"]))
         first = self._line
-        if len(self._fd_ix):
-            n = len(self._fd_ix)
-            out.append(Problem("fd", int(first[self._fd_ix[0]]),
-                               f"{self.path}:{int(first[self._fd_ix[0]])}: {n} CAN FD frame(s) (first here); "
-                               "the DBC is classic CAN, so they are not decoded", n))
+        fd_names = {self.codec.frame_id(n) for n in self.codec.message_names if self.codec.is_fd(n)}
+        foreign_fd = self._fd_ix[~np.isin(self._fid[self._fd_ix], list(fd_names))] if fd_names else self._fd_ix
+        if len(foreign_fd):
+            n = len(foreign_fd)
+            out.append(Problem("fd", int(first[foreign_fd[0]]),
+                               f"{self.path}:{int(first[foreign_fd[0]])}: {n} CAN FD frame(s) (first here) of "
+                               "messages the DBC defines as classic CAN (or not at all), so they are not decoded", n))
         if len(self._bad_ix):
             n, i = len(self._bad_ix), int(self._bad_ix[0])
             out.append(Problem("undecodable", int(first[i]),
@@ -259,12 +277,16 @@ class Log:
         message, bare = self.locate(signal)
         values = self._signal.get((message, bare))
         if values is None:
-            payload = self._payload.get(message)
-            if payload is None:
-                rows = self._rows[self._index[message]]
-                payload = self._payload[message] = np.ascontiguousarray(rows).view("<u8").reshape(-1)
             sig = self.codec.database.get_message_by_name(message).get_signal_by_name(bare)
-            values = self._signal[(message, bare)] = _decode_signal(payload, sig)
+            if self.codec.is_fd(message):
+                rows = self._message_rows(message, self._index[message])
+                values = self._signal[(message, bare)] = _decode_wide(rows, sig)
+            else:
+                payload = self._payload.get(message)
+                if payload is None:
+                    rows = self._rows[self._index[message]]
+                    payload = self._payload[message] = np.ascontiguousarray(rows).view("<u8").reshape(-1)
+                values = self._signal[(message, bare)] = _decode_signal(payload, sig)
         return self.messages(message), values
 
     def unit(self, signal: str) -> str:
@@ -284,6 +306,23 @@ def _decode_signal(payload: np.ndarray[Any, Any], sig: Any) -> Array:
     return raw.astype(np.float64) * sig.scale + sig.offset
 
 
+def _decode_wide(rows: np.ndarray[Any, Any], sig: Any) -> Array:
+    """:func:`_decode_signal` for frames longer than 8 bytes: the 64-bit little-endian word that starts at the
+    signal's first byte holds the whole field (fields are at most 57 bits wide in a byte-aligned word)."""
+    first = sig.start // 8
+    if sig.start % 8 + sig.length > 64:
+        raise LogError(f"signal {sig.name} ({sig.length} bits at bit {sig.start}) is too wide to decode here")
+    padded = np.zeros((len(rows), first + 8), dtype=np.uint8)
+    width = min(rows.shape[1], first + 8)
+    padded[:, :width] = rows[:, :width]
+    word = np.ascontiguousarray(padded[:, first:first + 8]).view("<u8").reshape(-1)
+    raw = (word >> np.uint64(sig.start % 8)) & np.uint64((1 << sig.length) - 1)
+    if sig.is_signed:
+        s = 1 << (sig.length - 1)
+        raw = (raw.astype(np.int64) ^ s) - s
+    return raw.astype(np.float64) * sig.scale + sig.offset
+
+
 def _crc_table() -> np.ndarray[Any, Any]:
     # One step of the CRC register for each register ^ byte value, from hil.wire.e2e (the one source of the CRC).
     return np.array([e2e.crc_continue(i, b"\x00") for i in range(256)], dtype=np.uint8)
@@ -293,14 +332,15 @@ _TABLE: np.ndarray[Any, Any] | None = None
 
 
 def _crc_ok(frame_id: int, rows: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
-    """:func:`hil.wire.e2e.crc_ok` for every 8-byte row at once."""
+    """:func:`hil.wire.e2e.crc_ok` for every row (one frame's payload, 8 or a CAN FD length) at once."""
     global _TABLE
     if _TABLE is None:
         _TABLE = _crc_table()
     reg = np.full(len(rows), e2e.data_id_register(frame_id), dtype=np.uint8)
-    for k in range(e2e.CRC_BYTE):
+    last = rows.shape[1] - 1
+    for k in range(last):
         reg = _TABLE[reg ^ rows[:, k]]
-    ok: np.ndarray[Any, Any] = reg == rows[:, e2e.CRC_BYTE]
+    ok: np.ndarray[Any, Any] = reg == rows[:, last]
     return ok
 
 

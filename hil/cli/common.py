@@ -50,6 +50,10 @@ def bus_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("-i", "--interface", help="python-can interface, e.g. socketcan, pcan, kvaser, hil-local")
     g.add_argument("-c", "--channel", help="channel, e.g. vcan0, can0, PCAN_USBBUS1, 0, 127.0.0.1:PORT")
     g.add_argument("-b", "--bitrate", type=int, help="bit rate in bit/s, e.g. 500000")
+    g.add_argument("--fd", action="store_true",
+                   help="open the bus for CAN FD (python-can's fd=True; implied by a DBC with FD frames, --dbc fd)")
+    g.add_argument("--data-bitrate", type=int, metavar="BPS",
+                   help="CAN FD data-phase bit rate, e.g. 2000000 (python-can's data_bitrate)")
     g.add_argument("--connect-timeout", type=float, default=10.0, metavar="S",
                    help="keep trying to reach the bus this long, e.g. while `hil bus` starts (default: 10)")
 
@@ -184,9 +188,22 @@ def bus_spec(args: argparse.Namespace, may_start_broker: bool) -> Any:
     timeout = getattr(args, "connect_timeout", 0.0)
     if not (math.isfinite(timeout) and timeout >= 0):
         raise ConfigError(f"--connect-timeout {timeout} must be a number of seconds >= 0, e.g. --connect-timeout 10")
-    return resolve_bus(
+    spec = resolve_bus(
         args.bus, args.interface, args.channel, args.bitrate, may_start_broker=may_start_broker
     )
+    data_bitrate = getattr(args, "data_bitrate", None)
+    if data_bitrate is not None and data_bitrate <= 0:
+        raise ConfigError(f"--data-bitrate {data_bitrate} must be positive, e.g. --data-bitrate 2000000")
+    fd = bool(getattr(args, "fd", False)) or data_bitrate is not None
+    if not fd and getattr(args, "dbc", None) is not None:
+        from hil.wire.codec import Codec, load_database
+
+        fd = Codec(load_database(args.dbc)).has_fd  # the DBC sends FD frames: the bus must carry them
+    if fd:
+        spec.kwargs["fd"] = True
+        if data_bitrate is not None:
+            spec.kwargs["data_bitrate"] = data_bitrate
+    return spec
 
 
 def gains_from_args(args: argparse.Namespace, controllers: list[str]) -> dict[str, float]:

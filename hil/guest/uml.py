@@ -4,8 +4,8 @@ The guest's root is the host's ``/`` through hostfs, so the command sees the sam
 virtualenv, output directories) and what it writes lands on the host. Inside, the init script this module writes
 mounts ``/proc``, ``/sys``, ``/dev/pts`` and a tmpfs on ``/dev/shm`` (multiprocessing's semaphores need one),
 loads the CAN modules (``can``, ``can-raw``, ``can-bcm``, ``can-dev``, ``vcan``, ``can-gw``), creates the vcan
-interfaces, exports the caller's environment, runs the command in the caller's directory, writes its exit status
-to a file on the host and powers the guest off. The guest has no network device but ``lo``.
+interfaces (MTU 72: CAN FD), exports the caller's environment, runs the command in the caller's directory,
+writes its exit status to a file on the host and powers the guest off. The guest has no network device but ``lo``.
 
 Costs measured here (UML 7.2, 2-vCPU VM): boot to the command about 2 s; inside, every system call traps to the
 host kernel (``time.perf_counter_ns`` 65 us, a SocketCAN send and receive 146 us): real-time loops run, slowly.
@@ -140,7 +140,7 @@ mount -t tmpfs -o size=512m tmpfs /dev/shm
 ok=1
 for m in {modules}; do insmod "$m" || ok=0; done
 ip link set up lo
-for i in {interfaces}; do ip link add dev "$i" type vcan && ip link set up "$i" || ok=0; done
+for i in {interfaces}; do ip link add dev "$i" type vcan && ip link set "$i" mtu 72 up || ok=0; done
 if [ "$ok" = 1 ]; then
 {exports}
 cd {cwd} && {command}

@@ -119,10 +119,11 @@ class _Rx:
 
     __slots__ = ("name", "frame_id", "receiver", "period", "grace", "next_due", "seen")
 
-    def __init__(self, name: str, frame_id: int, period: float, grace: float, config: E2EConfig | None) -> None:
+    def __init__(self, name: str, frame_id: int, period: float, grace: float, config: E2EConfig | None,
+                 length: int = e2e.FRAME_LENGTH) -> None:
         self.name = name
         self.frame_id = frame_id
-        self.receiver = E2EReceiver(frame_id, config)
+        self.receiver = E2EReceiver(frame_id, config, length)
         self.period = period  #: length of a reception cycle [s]
         self.grace = grace  #: how late a frame may be before its cycle counts as empty [s]
         self.next_due: float | None = None
@@ -148,11 +149,13 @@ class Node:
         self.epoch = epoch
         self._tx_counter: dict[str, int] = {}
         self._ids = {name: codec.frame_id(name) for name in codec.message_names}
+        self._fd = frozenset(name for name in codec.message_names if codec.is_fd(name))  # sent as CAN FD, BRS
         self._rx: dict[int, _Rx] = {}
         for name, (period, grace) in consumed.items():
             if name in self._ids and codec.has_e2e(name):
                 fid = self._ids[name]
-                self._rx[fid] = _Rx(name, fid, period, grace, e2e_config)
+                self._rx[fid] = _Rx(name, fid, period, grace, e2e_config,
+                                    codec.database.get_message_by_name(name).length)
         self.events: deque[tuple[float, str, str, str]] = deque(maxlen=max_events)
         """(t [s], what, message or channel, detail) of everything unusual: E2E statuses other than OK,
         state-machine transitions, implausible values, unknown IDs, error frames, timeouts, resumptions."""
@@ -200,8 +203,9 @@ class Node:
             self.stats["tx_encode_errors"] += 1
             return False
         self._tx_counter[name] = 0 if counter >= e2e.COUNTER_MAX else counter + 1
+        fd = name in self._fd
         msg = can.Message(timestamp=self.epoch + t_s, arbitration_id=self._ids[name], data=data,
-                          is_extended_id=False, check=False)
+                          is_extended_id=False, check=False, is_fd=fd, bitrate_switch=fd)
         try:
             self.bus.send(msg)
         except can.CanError:
@@ -280,7 +284,7 @@ class Node:
             st = receiver.status
             if st is not Status.OK:
                 if st is Status.ERROR:
-                    stats["rx_crc_errors" if len(data) == e2e.FRAME_LENGTH else "rx_decode_errors"] += 1
+                    stats["rx_crc_errors" if len(data) == receiver.length else "rx_decode_errors"] += 1
                 else:
                     stats[_STATUS_STAT[st]] += 1
                 self.event(t_s, st.value, rx.name)

@@ -151,8 +151,8 @@ class FaultBus(can.BusABC):
             if name is not None:
                 rec["message"] = name
             data = bytes(msg.data)
-            if len(data) == e2e.FRAME_LENGTH and name is not None:
-                rec["counter"] = data[e2e.COUNTER_BYTE] >> 4
+            if len(data) in e2e.E2E_LENGTHS and name is not None:
+                rec["counter"] = e2e.counter_of(data)
         rec.update(detail)
         self.log.add(self.now, self.role, f.kind, a.event, **rec)
 
@@ -208,7 +208,7 @@ class FaultBus(can.BusABC):
                 self._inserts = [a for a in self._inserts if not a.over(now)]
         fid = msg.arbitration_id
         data = bytes(msg.data)
-        own_counter = data[e2e.COUNTER_BYTE] >> 4 if len(data) == e2e.FRAME_LENGTH else None
+        own_counter = e2e.counter_of(data) if len(data) in e2e.E2E_LENGTHS else None
         actives = self._by_id.get(fid)
         try:
             if actives:
@@ -266,17 +266,17 @@ class FaultBus(can.BusABC):
         if kind == "stale_counter":
             if a.stale is None:
                 a.stale = self._last_counter.get(msg.arbitration_id, 0)
-            if len(buf) == e2e.FRAME_LENGTH:
+            if len(buf) in e2e.E2E_LENGTHS:
                 e2e.protect(msg.arbitration_id, buf, a.stale)
             detail["stale_counter"] = a.stale
         elif kind == "corrupt_crc":
-            if len(buf) == e2e.FRAME_LENGTH:
-                buf[e2e.CRC_BYTE] ^= 0xFF
+            if len(buf) in e2e.E2E_LENGTHS:
+                buf[-1] ^= 0xFF
         elif kind == "corrupt_payload":
             if f.bit // 8 < len(buf):
                 buf[f.bit // 8] ^= 1 << (f.bit % 8)
-            if f.fix_crc and len(buf) == e2e.FRAME_LENGTH:
-                buf[e2e.CRC_BYTE] = e2e.profile11_crc(msg.arbitration_id, bytes(buf[: e2e.CRC_BYTE]))
+            if f.fix_crc and len(buf) in e2e.E2E_LENGTHS:
+                buf[-1] = e2e.profile11_crc(msg.arbitration_id, bytes(buf[:-1]))
             detail.update(bit=f.bit, fix_crc=f.fix_crc)
         elif kind == "wrong_dlc":
             buf = buf[: f.dlc] if f.dlc < len(buf) else buf + bytes(f.dlc - len(buf))

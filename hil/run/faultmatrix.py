@@ -197,9 +197,9 @@ def frame_accounting(log: Any, excused: list[tuple[str, float, float]] | None = 
             per[fid] = _Seq()
     for fr in log.frames:
         s = per.get(fr.id)
-        if s is None or fr.is_error or len(fr.data) != e2e.FRAME_LENGTH or not e2e.crc_ok(fr.id, fr.data):
+        if s is None or fr.is_error or not e2e.crc_ok(fr.id, fr.data):
             continue
-        c = fr.data[e2e.COUNTER_BYTE] >> 4
+        c = e2e.counter_of(fr.data)
         if c > e2e.COUNTER_MAX:
             continue
         s.frames += 1

@@ -68,9 +68,9 @@ class SequenceChecker(can.Listener):
             return
         self.senders[sender].between += 1
         data = bytes(msg.data)
-        if len(data) != e2e.FRAME_LENGTH:
+        if len(data) not in e2e.E2E_LENGTHS:
             return
-        c = data[e2e.COUNTER_BYTE] >> 4
+        c = e2e.counter_of(data)
         self.counter_frames[fid] += 1
         last = self._counter.get(fid)
         self._counter[fid] = c

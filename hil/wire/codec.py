@@ -133,11 +133,14 @@ def _generate(msg: Message, fields: dict[str, _Field], payload: tuple[_Field, ..
             f"    x |= (round((v - {f.offset!r}) / {f.scale!r}) & {f.mask:#x}) << {f.start}",
         ]
     if has_e2e:
+        n = msg.length  # the trailer ends the frame: counter in the high nibble of byte n-2, CRC in byte n-1
+        trailer = e2e.trailer_bits(n)
         enc += [
             f"    if not 0 <= counter <= {e2e.COUNTER_MAX}:",
             "        raise counter_error(counter)",
-            "    x |= counter << 52",
-            "    return (x | crc_continue(REGISTER, x.to_bytes(7, 'little')) << 56).to_bytes(8, 'little')",
+            f"    x |= counter << {trailer['AliveCounter'][0]}",
+            f"    return (x | crc_continue(REGISTER, x.to_bytes({n - 1}, 'little')) << {trailer['Crc'][0]})"
+            f".to_bytes({n}, 'little')",
         ]
     else:
         enc.append(f"    return x.to_bytes({msg.length}, 'little')")
@@ -258,6 +261,16 @@ class Codec:
         "ecu" (any other sender, the ECU side)."""
         self._compiled(name)  # an unknown message: CodecError with suggestions
         return "plant" if "PLANT" in self._cantools[name].senders else "ecu"
+
+    def is_fd(self, name: str) -> bool:
+        """True when the DBC makes message ``name`` a CAN FD frame (VFrameFormat StandardCAN_FD)."""
+        self._compiled(name)
+        return bool(self._cantools[name].is_fd)
+
+    @property
+    def has_fd(self) -> bool:
+        """True when any message of the DBC is a CAN FD frame: the bus must be opened with ``fd=True``."""
+        return any(m.is_fd for m in self._cantools.values())
 
     def has_e2e(self, name: str) -> bool:
         """True when message ``name`` carries the AliveCounter/Crc trailer."""

@@ -12,8 +12,9 @@ from cantools.database.can import Database, Message
 from hil.errors import DbcError
 from hil.wire import e2e
 
-E2E_SIGNALS: dict[str, tuple[int, int]] = {"AliveCounter": (52, 4), "Crc": (56, 8)}
-"""E2E trailer signals and their (start bit, length); the layout :mod:`hil.wire.e2e` implements."""
+E2E_SIGNALS: dict[str, tuple[int, int]] = e2e.trailer_bits(8)
+"""E2E trailer signals and their (start bit, length) in a classic 8-byte frame; a CAN FD frame carries them at
+its own end (:func:`hil.wire.e2e.trailer_bits`), the layout :mod:`hil.wire.e2e` implements."""
 
 
 def _channels(template: tuple[str, ...], channels: tuple[int, ...]) -> tuple[str, ...]:
@@ -40,9 +41,14 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
 _FIX = "or use the packaged dbc/brake_hil.dbc"
 
 
-def default_dbc_path() -> Path:
-    """Path of the DBC shipped in the ``dbc`` package."""
-    return Path(str(importlib.resources.files("dbc").joinpath("brake_hil.dbc")))
+PACKAGED = {"classic": "brake_hil.dbc", "fd": "brake_hil_fd.dbc"}
+"""The DBCs shipped in the ``dbc`` package, by the short name ``--dbc`` also takes: classic CAN (the default),
+and the CAN FD variant whose PlantPressures is one 12-byte FD frame with every sensor at 0.25 kPa."""
+
+
+def default_dbc_path(variant: str = "classic") -> Path:
+    """Path of a DBC shipped in the ``dbc`` package (:data:`PACKAGED`)."""
+    return Path(str(importlib.resources.files("dbc").joinpath(PACKAGED[variant])))
 
 
 def _one_line(text: str) -> str:
@@ -60,6 +66,8 @@ def load_database(path: str | os.PathLike[str] | None = None, max_bytes: int = 1
     import io
     import stat
 
+    if path is not None and str(path) in PACKAGED:  # --dbc fd / --dbc classic (./fd for a file named fd)
+        path = default_dbc_path(str(path))
     source = Path(path) if path is not None else default_dbc_path()
     try:
         # non-blocking: opening a FIFO must not wait for a writer; the checks are on the open descriptor
@@ -115,9 +123,9 @@ def structure_problems(db: Database, source: str) -> list[str]:
         if msg.name in by_name:
             problems.append(f"{where} is defined twice; remove or rename one of them")
         by_name.add(msg.name)
-        if msg.is_extended_frame or msg.is_fd or msg.is_container:
+        if msg.is_extended_frame or msg.is_container:
             problems.append(
-                f"{where} is not a classic CAN frame with an 11-bit ID; brake-hil uses only those"
+                f"{where} is not a CAN frame with an 11-bit ID (classic or FD); brake-hil uses only those"
             )
         owner: dict[int, str] = {}
         seen: set[str] = set()
@@ -177,7 +185,13 @@ def _e2e_problems(msg: Message, where: str) -> list[str]:
         return []
     problems = []
     names = {sig.name: sig for sig in msg.signals}
-    for name, (start, length) in E2E_SIGNALS.items():
+    if msg.length not in e2e.E2E_LENGTHS:
+        return [f"{where} is periodic and E2E-protected, so its DLC must be 8 (or a CAN FD length of 12, 16, 20, "
+                f"24, 32, 48 or 64 bytes), not {msg.length}"]
+    if msg.length > 8 and not msg.is_fd:
+        return [f"{where} has {msg.length} bytes, which only CAN FD carries; give it BA_ \"VFrameFormat\" "
+                "StandardCAN_FD (the FD variant dbc/brake_hil_fd.dbc shows how)"]
+    for name, (start, length) in e2e.trailer_bits(msg.length).items():
         sig = names.get(name)
         if sig is None:
             problems.append(
@@ -189,8 +203,6 @@ def _e2e_problems(msg: Message, where: str) -> list[str]:
                 f"{where} E2E signal '{name}' is {sig.start}|{sig.length}; hil.wire.e2e expects "
                 f"{start}|{length}@1+ (1,0); fix it {_FIX}"
             )
-    if msg.length != e2e.FRAME_LENGTH:
-        problems.append(f"{where} is periodic and E2E-protected, so its DLC must be 8, not {msg.length}")
     return problems
 
 

@@ -7,6 +7,10 @@ Every periodic frame of dbc/brake_hil.dbc ends with a trailer:
 * ``Crc``: byte 7, CRC-8 SAE J1850 (polynomial 0x1D) over the 16-bit data ID, low byte then high byte
   (profile-11 data-ID mode BOTH), followed by payload bytes 0..6. The data ID is the frame's arbitration ID.
 
+A CAN FD frame (12, 16, 20, 24, 32, 48 or 64 bytes) carries the same trailer at its end: the counter in the
+high nibble of its second-to-last byte, the CRC in its last byte, over the data ID and every byte before it
+(:func:`trailer_bits`). The 8-byte layout above is that rule for eight bytes.
+
 Profile 11 itself puts the CRC in byte 0 and the counter in the low nibble of byte 1; we keep the payload
 at the front of the frame instead so the signal layout stays readable, and :func:`profile11_crc` is the
 layout-free core that both the standard layout (tested against the published vector) and ours use.
@@ -27,6 +31,7 @@ __all__ = [
     "COUNTER_MAX",
     "COUNTER_BYTE",
     "CRC_BYTE",
+    "E2E_LENGTHS",
     "FRAME_LENGTH",
     "counter_of",
     "crc8_sae_j1850",
@@ -36,6 +41,7 @@ __all__ = [
     "next_counter",
     "profile11_crc",
     "protect",
+    "trailer_bits",
 ]
 
 COUNTER_MAX = 14
@@ -45,6 +51,14 @@ COUNTER_BYTE = 6
 CRC_BYTE = 7
 """Byte holding the CRC (DBC start bit 56, length 8)."""
 FRAME_LENGTH = 8
+"""Length of a classic CAN frame with the trailer."""
+E2E_LENGTHS = (8, 12, 16, 20, 24, 32, 48, 64)
+"""Frame lengths that may carry the trailer: classic CAN's 8 and the CAN FD lengths above it."""
+
+
+def trailer_bits(length: int) -> dict[str, tuple[int, int]]:
+    """(start bit, length) of AliveCounter and Crc in a frame of ``length`` bytes (DBC Intel numbering)."""
+    return {"AliveCounter": (8 * (length - 2) + 4, 4), "Crc": (8 * (length - 1), 8)}
 
 
 def crc8_sae_j1850(data: bytes) -> int:
@@ -95,40 +109,42 @@ def profile11_crc(data_id: int, payload_without_crc: bytes) -> int:
 
 
 def _check_length(payload: bytes | bytearray) -> None:
-    if len(payload) != FRAME_LENGTH:
+    if len(payload) not in E2E_LENGTHS:
         raise CodecError(
-            f"E2E trailer needs an {FRAME_LENGTH}-byte payload, got {len(payload)} bytes; "
-            "every periodic frame in dbc/brake_hil.dbc has DLC 8"
+            f"E2E trailer needs a payload of {', '.join(map(str, E2E_LENGTHS))} bytes, got {len(payload)}; "
+            "every periodic frame of the DBC has DLC 8 (classic) or a CAN FD length"
         )
 
 
 def protect(frame_id: int, payload: bytearray, counter: int) -> None:
-    """Write ``counter`` into the high nibble of byte 6 and the CRC into byte 7 of ``payload``, in place.
+    """Write ``counter`` into the high nibble of the second-to-last byte and the CRC into the last byte of
+    ``payload`` (bytes 6 and 7 of a classic frame), in place.
 
-    The low nibble of byte 6 belongs to the signals and is kept. Raises :class:`CodecError` on a payload that
-    is not 8 bytes or a counter outside 0..14.
+    The low nibble of the counter's byte belongs to the signals and is kept. Raises :class:`CodecError` on a
+    payload of a length not in :data:`E2E_LENGTHS` or a counter outside 0..14.
     """
     _check_length(payload)
     if not 0 <= counter <= COUNTER_MAX:
         raise CodecError(f"alive counter {counter} outside 0..{COUNTER_MAX}; wrap it with next_counter()")
-    payload[COUNTER_BYTE] = (payload[COUNTER_BYTE] & 0x0F) | (counter << 4)
-    payload[CRC_BYTE] = profile11_crc(frame_id, bytes(payload[:CRC_BYTE]))
+    payload[-2] = (payload[-2] & 0x0F) | (counter << 4)
+    payload[-1] = profile11_crc(frame_id, bytes(payload[:-1]))
 
 
 def crc_ok(frame_id: int, payload: bytes | bytearray) -> bool:
-    """True when byte 7 holds the CRC of ``payload`` for ``frame_id``; a payload not 8 bytes long is never ok.
+    """True when the last byte holds the CRC of ``payload`` for ``frame_id``; a payload of a length not in
+    :data:`E2E_LENGTHS` is never ok.
 
     Only the CRC is judged here; whether the counter moved as it should is the receiver's business.
     """
-    if len(payload) != FRAME_LENGTH:
+    if len(payload) not in E2E_LENGTHS:
         return False
-    return payload[CRC_BYTE] == profile11_crc(frame_id, bytes(payload[:CRC_BYTE]))
+    return payload[-1] == profile11_crc(frame_id, bytes(payload[:-1]))
 
 
 def counter_of(payload: bytes | bytearray) -> int:
     """The alive counter carried in ``payload`` (may be 15 if the sender is broken; not checked here)."""
     _check_length(payload)
-    return payload[COUNTER_BYTE] >> 4
+    return payload[-2] >> 4
 
 
 def next_counter(counter: int) -> int:

@@ -52,8 +52,9 @@ _BAD = (Status.ERROR, Status.WRONGSEQUENCE)
 class E2EReceiver:
     """Tracks one protected message: its last counter, the status window and the state machine."""
 
-    def __init__(self, frame_id: int, config: E2EConfig | None = None) -> None:
+    def __init__(self, frame_id: int, config: E2EConfig | None = None, length: int = FRAME_LENGTH) -> None:
         self.frame_id = frame_id
+        self.length = length  #: the message's length in the DBC (8, or a CAN FD length); any other is ERROR
         self.config = config or E2EConfig()
         self.counts: Counter[str] = Counter()
         self.transitions: Counter[str] = Counter()  #: "FROM->TO" of the state machine, e.g. "VALID->INVALID"
@@ -74,7 +75,7 @@ class E2EReceiver:
     def _classify(self, payload: bytes | bytearray | None) -> Status:
         if payload is None:
             return Status.NONEWDATA
-        if len(payload) != FRAME_LENGTH or not crc_ok(self.frame_id, payload):
+        if len(payload) != self.length or not crc_ok(self.frame_id, payload):
             return Status.ERROR
         counter = counter_of(payload)
         if counter > COUNTER_MAX:
