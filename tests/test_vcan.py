@@ -48,10 +48,18 @@ def start(*args: str) -> subprocess.Popen[str]:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
+def _missing(why: str) -> None:
+    """In the guest or where the tier is required, a missing tool is a failure; on a user's host, a skip."""
+    if os.environ.get("HIL_IN_GUEST") == "1" or os.environ.get("HIL_VCAN_REQUIRED") == "1":
+        pytest.fail(why)
+    pytest.skip(why)
+
+
 def need(tool: str) -> str:
     path = shutil.which(tool)
     if path is None:
-        pytest.fail(f"{tool} (can-utils) is not installed: apt-get install can-utils")
+        _missing(f"{tool} (can-utils) is not installed: apt-get install can-utils")
+    assert path is not None
     return path
 
 
@@ -103,7 +111,7 @@ def gateway() -> Iterator[list[str]]:
     tool = need("cangw")
     res = subprocess.run([tool, "-F"], capture_output=True, text=True)
     if res.returncode != 0:
-        pytest.fail(f"cangw -F failed ({res.stderr.strip()}): the kernel lacks can-gw")
+        _missing(f"cangw -F failed ({res.stderr.strip()}): the kernel lacks can-gw (modprobe can-gw)")
     rules: list[str] = []
     yield rules
     subprocess.run([tool, "-F"], capture_output=True)
