@@ -18,8 +18,10 @@ FAKE = """#!/bin/sh
 if [ "$1" = "--version" ]; then echo 7.2.7; exit 0; fi
 for a in "$@"; do case "$a" in init=*) INIT="${a#init=}";; esac; done
 RC=$(sed -n 's/^echo $? > \\(.*\\)$/\\1/p' "$INIT")
+OUT=$(sed -n 's/^cd .* > \\(.*\\) 2>&1$/\\1/p' "$INIT")
+echo "Linux version 7.2.7 (the console, not the command)"
 case "{mode}" in
-  ok) echo "hello from the guest"; echo 0 > "$RC";;
+  ok) printf 'hello from the guest\\r\\n\\377' > "$OUT"; echo 0 > "$RC"; echo "Powering off.";;
   status) echo 3 > "$RC";;
   panic) echo "userspace - ptrace set fp regs failed, errno = 14";;
   die) echo "Kernel panic - not syncing";;
@@ -41,16 +43,17 @@ def _kernel(tmp_path: Path, mode: str) -> uml.Kernel:
     return found
 
 
-def test_the_command_status_comes_back(tmp_path: Path) -> None:
-    lines: list[str] = []
-    res = uml.run(["true"], kernel=_kernel(tmp_path, "ok"), check_kernel=False, echo=lines.append)
-    assert res.returncode == 0 and "hello from the guest" in lines
+def test_the_command_status_and_its_output_byte_for_byte_come_back(tmp_path: Path) -> None:
+    chunks: list[bytes] = []
+    res = uml.run(["true"], kernel=_kernel(tmp_path, "ok"), check_kernel=False, echo=chunks.append)
+    assert res.returncode == 0 and b"".join(chunks) == b"hello from the guest\r\n\xff"  # no console noise
+    assert "Linux version" not in res.output
     assert uml.run(["false"], kernel=_kernel(tmp_path, "status"), check_kernel=False).returncode == 3
 
 
 @pytest.mark.parametrize(("mode", "says"), [
     ("panic", "panics at boot on this CPU (ptrace set fp regs failed); run `hil guest setup`"),
-    ("die", "the guest stopped before the command finished; last output: Kernel panic"),
+    ("die", "the guest stopped before the command finished; last output: "),
 ])
 def test_a_guest_that_cannot_run_the_command_says_why(tmp_path: Path, mode: str, says: str) -> None:
     with pytest.raises(uml.GuestError) as err:
@@ -61,6 +64,15 @@ def test_a_guest_that_cannot_run_the_command_says_why(tmp_path: Path, mode: str,
 def test_a_guest_past_its_timeout_is_killed_with_what_it_started(tmp_path: Path) -> None:
     with pytest.raises(uml.GuestError, match="ran past 1 s and was killed"):
         uml.run(["true"], kernel=_kernel(tmp_path, "hang"), check_kernel=False, timeout=1.0)
+
+
+@pytest.mark.parametrize(("kw", "says"), [({"timeout": float("nan")}, "timeout nan"),
+                                          ({"timeout": float("inf")}, "timeout inf"),
+                                          ({"mem": "abc"}, "mem 'abc'"), ({"mem": "999T"}, "mem '999T'"),
+                                          ({"mem": "1M"}, "64M..64G")])
+def test_bad_guest_options_are_refused_before_boot(tmp_path: Path, kw: dict[str, object], says: str) -> None:
+    with pytest.raises(uml.GuestError, match=says.replace("(", r"\(")):
+        uml.run(["true"], kernel=_kernel(tmp_path, "hang"), check_kernel=False, **kw)  # type: ignore[arg-type]
 
 
 def test_the_init_script_quotes_what_it_is_given(tmp_path: Path) -> None:

@@ -163,3 +163,64 @@ def test_a_peer_that_never_answers_is_a_bus_error_not_a_hang() -> None:
 def test_a_malformed_sync_frame_stops_the_run_with_what_is_wrong(payload: bytes) -> None:
     with pytest.raises(BusError, match="sync frame"):
         sync.decode(sync.TICK_ID, payload)
+
+
+def _link(frames: list[can.Message], role: str, fingerprint: int | None = None) -> tuple[Link, _Wire]:
+    wire = _Wire(frames)
+    return Link(wire, 0.001, timeout=0.5, every=10, role=role, fingerprint=fingerprint), wire
+
+
+def _step(j: int) -> can.Message:
+    return can.Message(arbitration_id=sync.STEP_ID, data=sync.encode(j), is_extended_id=False)
+
+
+def test_a_second_rig_or_ecu_on_the_bus_stops_the_run() -> None:
+    link, wire = _link([_tick(0), _tick(1), _tick(1)], "recorder")
+    with wire, pytest.raises(BusError, match="a second rig on this bus"):
+        link.pump(lambda: False, "never")
+    link, wire = _link([_step(0), _step(0)], "recorder")
+    with wire, pytest.raises(BusError, match="a second ECU on this bus"):
+        link.pump(lambda: False, "never")
+
+
+@pytest.mark.parametrize(("role", "frame", "says"), [
+    ("ecu", _tick(0xFFFFFFFF), "LockstepTick 4294967295 cannot have been sent yet"),
+    ("rig", _step(0x7FFFFFFF), "LockstepStep 2147483647 cannot have been sent yet"),
+    ("rig", can.Message(arbitration_id=sync.RECORDED_ID, data=sync.encode(0x7FFFFFFF), is_extended_id=False),
+     "LockstepRecorded 2147483647 cannot have been sent yet"),
+])
+def test_a_sync_index_from_the_future_is_forged_and_refused(role: str, frame: can.Message, says: str) -> None:
+    link, wire = _link([frame], role)
+    with wire, pytest.raises(BusError, match=says):
+        link.pump(lambda: False, "never")
+
+
+def test_a_rig_with_another_dbc_is_refused_at_its_hello() -> None:
+    hello = can.Message(arbitration_id=sync.TICK_ID, data=sync.encode(0, sync.HELLO, 0xABCDEF), is_extended_id=False)
+    link, wire = _link([hello], "ecu", fingerprint=0x123456)
+    with wire, pytest.raises(BusError, match="the rig's DBC is not this ecu's .fingerprint abcdef, ours 123456"):
+        link.pump(lambda: link.hello, "hello")
+    link, wire = _link([hello], "ecu", fingerprint=0xABCDEF)
+    with wire:
+        link.pump(lambda: link.hello, "hello")
+
+
+def test_rig_and_ecu_with_different_dbcs_fail_at_once(tmp_path: Path) -> None:
+    bus = start("bus")
+    procs = [bus]
+    try:
+        assert bus.stdout is not None
+        channel = bus.stdout.readline().strip()
+        common = ["--bus", "local", "-c", channel, "--sync-timeout", "5"]
+        ecu = start("ecu", "--lockstep", *common, "--channels", "3")
+        procs.append(ecu)
+        plant = start("plant", "--lockstep", *common, "--dbc", "fd", "--duration", "1")
+        procs.append(plant)
+        _, err = ecu.communicate(timeout=60)
+        plant.communicate(timeout=60)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    assert ecu.returncode == 2 and "the rig's DBC is not this ecu's" in err, err
+    assert plant.returncode != 0

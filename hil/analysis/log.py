@@ -111,7 +111,8 @@ class Log:
         """(n, length) payload bytes of the decodable frames ``ix`` of message ``name``."""
         length = self.codec.database.get_message_by_name(name).length
         if self.codec.is_fd(name):
-            assert self._fd_row_of is not None
+            if self._fd_row_of is None or not len(ix):  # a log without FD frames: none of this message decodes
+                return np.zeros((0, length), dtype=np.uint8)
             return self._fd_rows[self._fd_row_of[ix], :length]
         return self._rows[ix, :length]
 

@@ -186,7 +186,9 @@ class LocalBus(can.BusABC):
                 f"reconnect_timeout={reconnect_timeout!r} must be a number of seconds >= 0"
             )
         # bitrate and similar options of real interfaces are accepted and ignored: the broker has no bit time.
-        for option in ("bitrate", "data_bitrate", "fd"):  # FD frames always pass: the broker has no bit time
+        # python-can's CAN FD convention: FD frames only on a bus opened with fd=True; no bit timing here
+        self.fd = bool(kwargs.pop("fd", False))
+        for option in ("bitrate", "data_bitrate"):
             kwargs.pop(option, None)
         self.receive_own_messages = bool(kwargs.pop("receive_own_messages", False))
         try:
@@ -503,6 +505,9 @@ class LocalBus(can.BusABC):
             del self._txbuf[:sent]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd and not self.fd:
+            raise can.CanOperationError("a CAN FD frame on a bus opened without fd=True; open it with fd=True "
+                                        "(the CLI's --fd, implied by a DBC with FD frames)")
         record = pack(msg, msg.timestamp or time.time(), echo=self.receive_own_messages)
         with self._lock:
             if self.dead is not None:

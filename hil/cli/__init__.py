@@ -48,6 +48,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser = build_parser(command)  # imports most of the package: a Ctrl-C here is an interrupt too
         args = parser.parse_args(argv)
     except KeyboardInterrupt:
+        _ignore_further_interrupts()
         interrupts.forget_caught()
         print("interrupted", file=sys.stderr)
         return 130
@@ -59,9 +60,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _ignore_further_interrupts()
         interrupts.forget_caught()
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _ignore_further_interrupts() -> None:
+    """A second Ctrl-C while the first one is being handled (a terminal's double press, GNU timeout forwarding
+    SIGINT to the group) must not break the way out: from here on the command only ends."""
+    import signal
+
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except (ValueError, OSError):  # not the main thread
+        pass
 
 
 if __name__ == "__main__":

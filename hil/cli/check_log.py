@@ -76,9 +76,22 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     if not 1 <= channels <= MAX_CHANNELS:
         raise ConfigError(f"--channels {channels}: give 1..{MAX_CHANNELS}")
     # None: the log has no running scenario's demand, or (a problem below) its time runs backwards
-    out["tracking"] = None if log.out_of_order else demand_tracking(log, channels)
-    problems = list(log.problems)
     from hil.analysis.candump import Problem
+    from hil.errors import LogError
+
+    problems = list(log.problems)
+    try:
+        out["tracking"] = None if log.out_of_order else demand_tracking(log, channels)
+    except LogError as err:
+        if not problems:
+            raise
+        # e.g. a CAN FD log read with the classic DBC: its problems (listed) say why nothing decodes
+        out["tracking"] = None
+        problems.append(Problem("tracking", None, f"tracking not judged: {err}", 0))
+    for what in ("duplicated", "reordered"):
+        if acc[what]:  # frames the alive counters show twice or out of order: a second sender, or a bad log
+            problems.append(Problem(what, None, f"{acc[what]} frame(s) {what} by the alive counters (a second "
+                                    "sender of the same messages, or a log spliced together)", int(acc[what])))
 
     for name, block in ([] if log.out_of_order else acc["by_message"].items()):
         # (not judged on a log out of time order: that is its problem, and the counters' sequence means nothing)

@@ -68,8 +68,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         command = command[1:]
     if not command:
         raise ConfigError("hil guest run: give the command after --, e.g. hil guest run -- candump -L vcan0")
-    if args.timeout <= 0:
-        raise ConfigError(f"--timeout {args.timeout}: must be positive, in seconds")
-    res = uml.run(command, timeout=args.timeout, mem=args.mem, echo=print)
+    import math
+
+    if not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ConfigError(f"--timeout {args.timeout}: must be a positive, finite number of seconds")
+
+    def echo(chunk: bytes) -> None:
+        sys.stdout.buffer.write(chunk)
+        sys.stdout.buffer.flush()
+
+    res = uml.run(command, timeout=args.timeout, mem=args.mem, echo=echo)
     print(f"guest: exit {res.returncode} after {res.seconds:.1f} s", file=sys.stderr)
     return res.returncode

@@ -186,10 +186,17 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
 
     sched = Schedule.from_codec(codec)
     node: Any
-    if not (args.sync_timeout > 0):
-        raise ConfigError(f"--sync-timeout {args.sync_timeout}: give a positive number of seconds, e.g. 30")
+    import math
+
+    import can
+
+    from hil.wire.dbcfile import dbc_fingerprint
+
+    if not (math.isfinite(args.sync_timeout) and args.sync_timeout > 0):
+        raise ConfigError(f"--sync-timeout {args.sync_timeout}: give a positive, finite number of seconds, e.g. 30")
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as raw:
-        link = Link(raw, sched.tick, timeout=args.sync_timeout)
+        link = Link(raw, sched.tick, timeout=args.sync_timeout, every=sched.every,
+                    fingerprint=dbc_fingerprint(args.dbc), role="rig" if role == "plant" else "ecu")
         nbus = link.bus()
         try:
             if role == "plant":
@@ -211,13 +218,20 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                 print(f"ecu (lockstep): {controller}, {args.channels} channel(s); waits for `hil plant "
                       f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
                 count = {"steps": ecu_lockstep(link, lambda j, t: node.step(t), sched.every)}
+        except can.CanError as err:
+            raise BusError(f"lockstep: the bus failed: {err}") from err
         finally:
             nbus.shutdown()
     stats: dict[str, Any] = {"mode": "lockstep", **count, "node": dict(node.stats), "e2e": node.e2e_summary(),
                              "safety": node.safety(), "link": link.report()}
     print(json.dumps(stats, indent=2))
     if link.sync_gaps:
-        print(f"{link.sync_gaps} lockstep sync frame(s) were lost on the bus", file=sys.stderr)
+        print(f"{link.sync_gaps} lockstep sync frame(s) were lost on the bus (or this {role} joined late)",
+              file=sys.stderr)
+        return 1
+    if role == "ecu" and node.receiver("PlantPressures").counts.get("OK", 0) == 0:
+        print("the ECU never received a valid PlantPressures frame: is the rig's DBC this one (--dbc)?",
+              file=sys.stderr)
         return 1
     return 0
 

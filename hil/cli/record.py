@@ -40,8 +40,13 @@ def cmd_record(args: argparse.Namespace) -> int:
     if out.parent and not out.parent.exists():
         raise ConfigError(f"--out {out}: directory {out.parent} does not exist; create it first")
     if args.lockstep:
+        import math
+
         if duration is not None:
             raise ConfigError("hil record --lockstep ends with the rig's run; drop --duration")
+        if not (math.isfinite(args.sync_timeout) and args.sync_timeout > 0):  # before the log is opened
+            raise ConfigError(f"--sync-timeout {args.sync_timeout}: give a positive, finite number of seconds, "
+                              "e.g. 30")
         return _record_lockstep(args, spec, out)
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
         end = None if duration is None else time.monotonic() + duration
@@ -109,13 +114,16 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
             msg.is_rx = True
             writer.on_message_received(msg)
 
-        if not (args.sync_timeout > 0):
-            raise ConfigError(f"--sync-timeout {args.sync_timeout}: give a positive number of seconds, e.g. 30")
-        link = Link(bus, sched.tick, timeout=args.sync_timeout)
+        from hil.wire.dbcfile import dbc_fingerprint
+
+        link = Link(bus, sched.tick, timeout=args.sync_timeout, every=sched.every,
+                    fingerprint=dbc_fingerprint(args.dbc), role="recorder")
         print(f"recording a lockstep run on {spec.describe()} -> {out}; start the rig and the ECU now",
               file=sys.stderr, flush=True)
         try:
             frames = record_lockstep(link, write, sched.every, start_timeout=float("inf"))
+        except can.CanError as err:
+            raise BusError(f"recording stopped: the bus failed ({err}); the log keeps what came before") from err
         finally:
             writer.stop()
         from hil.bus.kernel import socket_drops
@@ -127,6 +135,7 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
               file=sys.stderr)
         return 1
     if link.sync_gaps:
-        print(f"error: {link.sync_gaps} lockstep sync frame(s) were lost: the log has holes", file=sys.stderr)
+        print(f"error: {link.sync_gaps} lockstep sync frame(s) were lost (or the recorder joined late): the log "
+              "has holes", file=sys.stderr)
         return 1
     return 0

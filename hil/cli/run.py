@@ -68,6 +68,9 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
                           "(--bus local, -i, -c) to run the parts as processes over it, or drop -b")
     dbc = dbc_path(args)
     faults = fault_schedule(args, dbc)
+    if args.lockstep and over_bus and faults is not None and faults.faults:  # before any output is written
+        raise ConfigError("--faults with --lockstep over a bus is not supported yet; run the fault schedule in the "
+                          "in-process lockstep (drop the bus options) or in real time (drop --lockstep)")
     params = gains_from_args(args, controllers)
     table, table_source = table_from_args(args, sc.channels)
     spec = None if args.lockstep and not over_bus else bus_spec(args, may_start_broker=True)

@@ -13,6 +13,7 @@ host kernel (``time.perf_counter_ns`` 65 us, a SocketCAN send and receive 146 us
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shlex
@@ -25,6 +26,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from hil.errors import HilError
 
@@ -143,7 +145,7 @@ ip link set up lo
 for i in {interfaces}; do ip link add dev "$i" type vcan && ip link set "$i" mtu 72 up || ok=0; done
 if [ "$ok" = 1 ]; then
 {exports}
-cd {cwd} && {command}
+cd {cwd} && {command} > {out} 2>&1
 echo $? > {rc}
 else
 echo "guest set-up failed" > {rc}
@@ -167,10 +169,11 @@ def run(
     timeout: float = 900.0,
     mem: str = "2G",
     interfaces: Sequence[str] = ("vcan0", "vcan1"),
-    echo: Callable[[str], None] | None = None,
+    echo: Callable[[bytes], None] | None = None,
     check_kernel: bool = True,
 ) -> GuestResult:
-    """Run ``argv`` in a fresh guest; its stdout and stderr go to the guest's console, returned (and echoed).
+    """Run ``argv`` in a fresh guest; its stdout and stderr, merged, are returned as text and handed to ``echo``
+    as raw bytes while it runs (the kernel's own messages are not among them).
 
     Raise :class:`GuestError` if no kernel boots here, the guest's set-up fails, or ``timeout`` passes (the
     guest is then killed, with everything it started).
@@ -186,8 +189,14 @@ def run(
     path = os.pathsep.join(dict.fromkeys([str(Path(sys.executable).parent), *environ.get("PATH", "").split(
         os.pathsep), "/usr/sbin", "/usr/bin", "/sbin", "/bin"]))
     environ["PATH"] = path
+    if not (math.isfinite(timeout) and timeout > 0):
+        raise GuestError(f"timeout {timeout!r}: give a positive, finite number of seconds")
+    if not _MEM.match(mem) or not 64 <= _mem_mib(mem) <= 65536:
+        raise GuestError(f"mem {mem!r}: give the guest's memory as e.g. 512M or 2G (64M..64G)")
     with tempfile.TemporaryDirectory(prefix="hil-guest-") as tmp:
         rc_file = Path(tmp) / "rc"
+        out_file = Path(tmp) / "out"
+        out_file.touch()
         init = Path(tmp) / "init"
         init.write_text(_INIT.format(
             path=shlex.quote(path),
@@ -195,16 +204,21 @@ def run(
             interfaces=" ".join(shlex.quote(i) for i in interfaces),
             exports="\n".join(f"export {k}={shlex.quote(v)}" for k, v in environ.items() if _SAFE_KEY.match(k)),
             cwd=shlex.quote(str(cwd or Path.cwd())),
-            command=" ".join(shlex.quote(a) for a in argv) + " </dev/null 2>&1",
+            command=" ".join(shlex.quote(a) for a in argv) + " </dev/null",
+            out=shlex.quote(str(out_file)),
             rc=shlex.quote(str(rc_file)),
         ))
         init.chmod(0o755)
         cmd = [str(kernel.path), f"mem={mem}", "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "rw",
                f"init={init}", "quiet", "con=null", "con0=fd:0,fd:1"]
         started = time.monotonic()
+        # the console (the kernel's messages) comes through the pipe; the command's own output through a file on
+        # the host, copied as it grows, byte for byte
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                start_new_session=True, env={"PATH": "/usr/bin:/bin", "TMPDIR": tmp, "HOME": tmp})
-        lines: list[str] = []
+                                start_new_session=True, env={"PATH": "/usr/bin:/bin", "TMPDIR": tmp, "HOME": tmp},
+                                preexec_fn=_die_with_parent)
+        console = bytearray()
+        captured = bytearray()
         deadline = started + timeout
         assert proc.stdout is not None
         try:
@@ -212,45 +226,76 @@ def run(
 
             sel = selectors.DefaultSelector()
             sel.register(proc.stdout, selectors.EVENT_READ)
-            buf = b""
-            while True:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise subprocess.TimeoutExpired(cmd, timeout)
-                if not sel.select(min(left, 1.0)):
-                    if proc.poll() is not None:
+            with open(out_file, "rb") as out:
+                while True:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise subprocess.TimeoutExpired(cmd, timeout)
+                    ready = sel.select(min(left, 0.2))
+                    _copy(out, captured, echo)
+                    if not ready:
+                        if proc.poll() is not None:
+                            break
+                        continue
+                    chunk = os.read(proc.stdout.fileno(), 65536)
+                    if not chunk:
                         break
-                    continue
-                chunk = os.read(proc.stdout.fileno(), 65536)
-                if not chunk:
-                    break
-                buf += chunk
-                *done, buf = buf.split(b"\n")
-                for raw in done:
-                    line = raw.decode("utf-8", "replace").rstrip("\r")
-                    lines.append(line)
-                    if echo is not None and not line.startswith(_NOISE):
-                        echo(line)
-            proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+                    console += chunk[: max(0, _CONSOLE_KEEP - len(console))]
+                proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+                _copy(out, captured, echo)
         except subprocess.TimeoutExpired:
             _kill(proc)
             raise GuestError(f"the guest ran past {timeout:.0f} s and was killed; last output: "
-                             + " | ".join(lines[-5:])) from None
+                             + _tail(captured, console)) from None
         finally:
             _kill(proc)
         seconds = time.monotonic() - started
-        output = "\n".join(lines)
-        if _FP_REGS_PANIC in output:
+        output = captured.decode("utf-8", "replace")
+        if _FP_REGS_PANIC.encode() in console:
             raise GuestError(f"{kernel.path} ({kernel.version}) panics at boot on this CPU ({_FP_REGS_PANIC}); "
                              "run `hil guest setup` for a kernel that boots here")
         try:
             status = rc_file.read_text().strip()
         except OSError:
             raise GuestError("the guest stopped before the command finished; last output: "
-                             + " | ".join(lines[-5:])) from None
+                             + _tail(captured, console)) from None
         if not status.isdigit():
-            raise GuestError(f"guest set-up failed (CAN modules or vcan); output: {' | '.join(lines[-8:])}")
+            raise GuestError(f"guest set-up failed (CAN modules or vcan); output: {_tail(b'', console, 8)}")
         return GuestResult(int(status), output, seconds)
+
+
+_CONSOLE_KEEP = 1 << 20  #: bytes of the kernel's console kept for error messages
+_MEM = re.compile(r"^[1-9][0-9]*[MG]$")
+
+
+def _mem_mib(mem: str) -> int:
+    return int(mem[:-1]) * (1024 if mem.endswith("G") else 1)
+
+
+def _copy(src: Any, sink: bytearray, echo: Callable[[bytes], None] | None) -> None:
+    chunk = src.read()
+    if chunk:
+        sink += chunk
+        if echo is not None:
+            echo(chunk)
+
+
+def _tail(captured: bytes | bytearray, console: bytes | bytearray, n: int = 5) -> str:
+    lines = [ln for ln in bytes(console).decode("utf-8", "replace").splitlines()
+             if ln.strip() and not ln.startswith(_NOISE)]
+    own = bytes(captured).decode("utf-8", "replace").splitlines()
+    return " | ".join((own + lines)[-n:]) or "(nothing)"
+
+
+def _die_with_parent() -> None:
+    """In the kernel's process, before exec: SIGKILL when the harness dies (PR_SET_PDEATHSIG), so a guest never
+    outlives the command that started it."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 def _kill(proc: subprocess.Popen[bytes]) -> None:

@@ -48,9 +48,13 @@ class Link:
     frame is stamped with :attr:`stamp` (simulated seconds) and queued for the node (:meth:`bus`).
     """
 
-    def __init__(self, raw: can.BusABC, tick: float, *, timeout: float = 30.0, follow_ticks: bool = True) -> None:
+    def __init__(self, raw: can.BusABC, tick: float, *, timeout: float = 30.0, follow_ticks: bool = True,
+                 every: int = 10, fingerprint: int | None = None, role: str = "node") -> None:
         self.raw = raw
         self.tick = tick
+        self.every = every
+        self.fingerprint = fingerprint  # the DBC's (hil.wire.sync.fingerprint); a rig's HELLO must carry it
+        self.role = role  # "rig", "ecu", "recorder": what this end may plausibly receive
         self.timeout = timeout
         self.follow_ticks = follow_ticks  # stamp = the time of the tick after the newest LockstepTick
         self.queue: deque[can.Message] = deque()
@@ -63,6 +67,8 @@ class Link:
         self.sync_frames = 0
         self.sync_gaps = 0  # sync indices that never arrived (a lost frame)
         self.sent_sync = 0
+        self.sent_tick = -1  # newest tick index this end sent (the rig)
+        self.sent_step = -1  # newest step index this end sent (the ECU)
 
     def take(self, msg: can.Message) -> None:
         fid = msg.arbitration_id
@@ -70,26 +76,50 @@ class Link:
             s = sync.decode(fid, bytes(msg.data))
             self.sync_frames += 1
             if s.hello:
+                if self.fingerprint is not None and s.fingerprint != self.fingerprint:
+                    raise BusError(f"lockstep: the rig's DBC is not this {self.role}'s (fingerprint "
+                                   f"{s.fingerprint:06x}, ours {self.fingerprint:06x}); give both the same --dbc")
                 self.hello = True
                 return
+            every = self.every
             if fid == sync.RECORDED_ID:
-                self.recorded = max(self.recorded, s.index)
+                if self.role == "rig" and s.index * every - 1 > self.sent_tick:
+                    raise self._implausible("LockstepRecorded", s.index, f"the rig has sent ticks up to "
+                                            f"{self.sent_tick} only")
+                self.recorded = max(self.recorded, s.index)  # two recorders may acknowledge the same step
                 return
             if fid == sync.TICK_ID:
+                if s.index <= self.tick_done:
+                    raise BusError(f"lockstep: LockstepTick {s.index} arrived after tick {self.tick_done}: a "
+                                   "second rig on this bus? Run one `hil plant --lockstep` per bus")
+                if self.role == "ecu" and s.index > (self.sent_step + 1) * every - 1:
+                    raise self._implausible("LockstepTick", s.index, f"the ECU has done steps up to "
+                                            f"{self.sent_step} only")
                 if s.index > self.tick_done + 1:
                     self.sync_gaps += s.index - self.tick_done - 1
-                self.tick_done = max(self.tick_done, s.index)
+                self.tick_done = s.index
                 if s.end:
                     self.end_tick = s.index
                 if self.follow_ticks:
                     self.stamp = (self.tick_done + 1) * self.tick
             else:
+                if s.index <= self.step_done:
+                    raise BusError(f"lockstep: LockstepStep {s.index} arrived after step {self.step_done}: a "
+                                   "second ECU on this bus? Run one `hil ecu --lockstep` per bus")
+                if self.role == "rig" and s.index * every - 1 > self.sent_tick:
+                    raise self._implausible("LockstepStep", s.index, f"the rig has sent ticks up to "
+                                            f"{self.sent_tick} only")
                 if s.index > self.step_done + 1:
                     self.sync_gaps += s.index - self.step_done - 1
-                self.step_done = max(self.step_done, s.index)
+                self.step_done = s.index
             return
         msg.timestamp = self.stamp
         self.queue.append(msg)
+
+    @staticmethod
+    def _implausible(name: str, index: int, why: str) -> BusError:
+        return BusError(f"lockstep: {name} {index} cannot have been sent yet ({why}): a forged or foreign sync "
+                        "frame on this bus; stop whatever else sends IDs 0x7F2..0x7F4")
 
     def pump(self, done: Callable[[], bool], what: str, timeout: float | None = None, *,
              soft: bool = False) -> bool:
@@ -110,10 +140,17 @@ class Link:
         return True
 
     def send_sync(self, frame_id: int, index: int, flags: int = 0) -> None:
-        msg = can.Message(arbitration_id=frame_id, data=sync.encode(index, flags), is_extended_id=False,
-                          timestamp=self.stamp)
-        self.raw.send(msg)
+        msg = can.Message(arbitration_id=frame_id, data=sync.encode(index, flags, self.fingerprint or 0),
+                          is_extended_id=False, timestamp=self.stamp)
+        try:
+            self.raw.send(msg)
+        except can.CanError as err:
+            raise BusError(f"lockstep: the bus refused a sync frame ({err})") from err
         self.sent_sync += 1
+        if frame_id == sync.TICK_ID and not flags & sync.HELLO:
+            self.sent_tick = index
+        elif frame_id == sync.STEP_ID:
+            self.sent_step = index
 
     def bus(self) -> LinkBus:
         return LinkBus(self)

@@ -47,7 +47,10 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
         sched = Schedule.from_codec(codec)
         ticks = sched.ticks(duration)
         with open_bus(bus_kw, connect_timeout=5.0) as raw:
-            link = Link(raw, sched.tick, timeout=timeout)
+            from hil.wire.dbcfile import dbc_fingerprint
+
+            link = Link(raw, sched.tick, timeout=timeout, every=sched.every, fingerprint=dbc_fingerprint(opts.dbc),
+                        role={"plant": "rig"}.get(role, role))
             if role == "recorder":
                 writer = can.CanutilsLogWriter(log_path, channel="vcan0")
 

@@ -51,6 +51,20 @@ def default_dbc_path(variant: str = "classic") -> Path:
     return Path(str(importlib.resources.files("dbc").joinpath(PACKAGED[variant])))
 
 
+def dbc_fingerprint(path: str | os.PathLike[str] | None = None) -> int:
+    """The 24-bit fingerprint (:func:`hil.wire.sync.fingerprint`) of a DBC file's bytes (``None``: the packaged
+    one; ``"fd"``: the packaged FD variant), so that lockstep peers can tell they use the same DBC."""
+    from hil.wire import sync
+
+    if path is not None and str(path) in PACKAGED:
+        path = default_dbc_path(str(path))
+    source = Path(path) if path is not None else default_dbc_path()
+    try:
+        return sync.fingerprint(source.read_bytes()[: 10 * 1024 * 1024])
+    except OSError as err:
+        raise DbcError(f"{source}: cannot read the DBC ({err.strerror or err})") from err
+
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
