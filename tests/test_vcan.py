@@ -314,7 +314,7 @@ def test_a_receive_queue_overrun_is_counted_not_silent(tmp_path: Path) -> None:
     assert int(m.group(1)) > 0 and written + int(m.group(1)) == n, (written, m.group(1))
 
 
-def _gateway_run(tmp: Path, duration: str, during: object = None) -> tuple[Path, dict[str, object]]:
+def _gateway_run(tmp: Path, duration: str, during: object = None, ecu_rc: int = 0) -> tuple[Path, dict[str, object]]:
     """A lockstep run with the rig on vcan0 and the ECU on vcan1; the recorder on ``vcan0`` (the rig's side)."""
     log = tmp / "rig_side.log"
     before = receivers("vcan0")
@@ -332,8 +332,8 @@ def _gateway_run(tmp: Path, duration: str, during: object = None) -> tuple[Path,
     finally:
         for p in (plant, ecu, rec):
             p.kill()
-    assert plant.returncode == 0 and ecu.returncode == 0 and rec.returncode == 0, (p_err, e_err, r_err)
-    return log, {"plant": json.loads(p_out), "ecu": json.loads(e_out)}
+    assert plant.returncode == 0 and ecu.returncode == ecu_rc and rec.returncode == 0, (p_err, e_err, r_err)
+    return log, {"plant": json.loads(p_out), "ecu": json.loads(e_out), "ecu_stderr": e_err}
 
 
 def test_payload_bits_flipped_by_the_kernel_gateway_fail_the_crc_one_for_one(tmp_path: Path,
@@ -342,7 +342,8 @@ def test_payload_bits_flipped_by_the_kernel_gateway_fail_the_crc_one_for_one(tmp
     cangw("-A", "-s", "vcan0", "-d", "vcan1", "-e", "-f", "100:7FF", "-m", "XOR:D:0.0.0001000000000000")
     cangw("-A", "-s", "vcan0", "-d", "vcan1", "-e", "-f", "100~7FF")
     cangw("-A", "-s", "vcan1", "-d", "vcan0", "-e")
-    _, reports = _gateway_run(tmp_path, "1")
+    _, reports = _gateway_run(tmp_path, "1", ecu_rc=1)  # 1: it never received a valid sensor frame, and says so
+    assert "never received a valid PlantPressures" in str(reports["ecu_stderr"])
     flipped = handled(cangw("-L"), "XOR:D")
     ecu = reports["ecu"]
     assert flipped == 1000  # every PlantPressures frame of the run, one per plant tick
