@@ -98,3 +98,35 @@ def test_an_fd_run_in_lockstep_across_processes_is_the_in_process_one(tmp_path: 
     assert sum(" 100##" in ln for ln in lines) == 1500
     rmse = summary["controllers"]["smc-lpd"]["rmse_MPa"]
     print(f"FD variant, smc-lpd, 1.5 s lockstep: RMSE {rmse}")
+
+
+def test_a_message_without_the_bit_rate_switch_is_counted_and_sent_at_the_nominal_rate(tmp_path: Path) -> None:
+    import can
+
+    from hil.nodes.base import Node
+
+    dbc = tmp_path / "nobrs.dbc"
+    dbc.write_text(default_dbc_path("fd").read_text().replace('BA_DEF_DEF_ "CANFD_BRS" "1";',
+                                                              'BA_DEF_DEF_ "CANFD_BRS" "0";'))
+    db = load_database(dbc)
+    assert bus_load(db, 500_000, 4)["messages"]["PlantPressures"]["frame_bits"] == 33 + 154
+    codec = Codec(db)
+    assert not codec.brs("PlantPressures")
+
+    class Wire(can.BusABC):
+        sent: list[can.Message] = []
+
+        def __init__(self, **kw: object) -> None:
+            super().__init__(**kw)
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            self.sent.append(msg)
+
+        def _recv_internal(self, timeout: float | None) -> tuple[None, bool]:
+            return None, False
+
+    with Wire(channel="x") as wire:
+        node = Node(wire, codec, 0.0, {})
+        node.send("PlantPressures", {"MasterPressure": 1e6}, 0.0)
+        (msg,) = wire.sent
+        assert msg.is_fd and not msg.bitrate_switch and len(msg.data) == 12

@@ -17,7 +17,7 @@ FAKE = """#!/bin/sh
 # a stand-in for linux.uml: --version, then whatever MODE says
 if [ "$1" = "--version" ]; then echo 7.2.7; exit 0; fi
 for a in "$@"; do case "$a" in init=*) INIT="${a#init=}";; esac; done
-RC=$(sed -n 's/^echo $? > \\(.*\\)$/\\1/p' "$INIT")
+RC=$(sed -n 's/^echo "$?" > \\(.*\\)$/\\1/p' "$INIT")
 OUT=$(sed -n 's/^cd .* > \\(.*\\) 2>&1$/\\1/p' "$INIT")
 echo "Linux version 7.2.7 (the console, not the command)"
 case "{mode}" in
@@ -170,3 +170,31 @@ def test_the_tier_skips_with_the_reason_or_fails_where_it_is_required(pytester: 
         del os.environ["HIL_VCAN_GUEST"], os.environ["HIL_VCAN_REQUIRED"]
     res.assert_outcomes(**outcome)
     res.stdout.fnmatch_lines(["*no vcan0/vcan1 here and HIL_VCAN_GUEST=0*"])
+
+
+def test_setup_never_removes_a_directory_it_did_not_make(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # everything up to the final swap is faked; the swap must refuse a non-empty directory of someone else's
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "thesis.tex").write_text("precious")
+    monkeypatch.setattr(fetch.shutil, "which", lambda name: "/bin/true")
+    monkeypatch.setattr(fetch, "_verified_release", lambda *a: "SHA256:\n x 1 main/binary-amd64/Packages.xz\n")
+    monkeypatch.setattr(fetch, "_get", lambda url, limit=0: b"")
+    monkeypatch.setattr(fetch, "_hash_of", lambda *a: hashlib.sha256(b"").hexdigest())
+    index = "".join(f"Package: {p}\nVersion: 1\nFilename: pool/{p}.deb\nSHA256: {hashlib.sha256(b'').hexdigest()}\n\n"
+                    for p in fetch.PACKAGES)
+    monkeypatch.setattr(fetch.lzma, "decompress", lambda data: index.encode())
+    monkeypatch.setattr(fetch, "_deb_data", lambda deb: tarfile.open(fileobj=io.BytesIO(_deb_tar()), mode="r:"))
+    monkeypatch.setattr(fetch.subprocess, "run", lambda *a, **k: type("R", (), {"returncode": 0, "stderr": ""})())
+    with pytest.raises(fetch.FetchError, match="is not a kernel `hil guest setup` installed"):
+        fetch.install(work, say=lambda s: None)
+    assert (work / "thesis.tex").read_text() == "precious"
+
+
+def _deb_tar() -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:") as tar:
+        info = tarfile.TarInfo("./usr/bin/linux.uml")
+        info.size = 1
+        tar.addfile(info, io.BytesIO(b"K"))
+    return buf.getvalue()

@@ -224,3 +224,12 @@ def test_rig_and_ecu_with_different_dbcs_fail_at_once(tmp_path: Path) -> None:
             p.wait()
     assert ecu.returncode == 2 and "the rig's DBC is not this ecu's" in err, err
     assert plant.returncode != 0
+
+
+def test_a_run_shorter_than_one_tick_is_refused() -> None:
+    from hil.errors import ConfigError
+    from hil.run.busstep import plant_lockstep
+
+    link, wire = _link([], "rig")
+    with wire, pytest.raises(ConfigError, match="at least one tick"):
+        plant_lockstep(link, lambda k, t: None, 0, 10)

@@ -204,3 +204,17 @@ def test_rates_are_judged_against_the_run_dbc(tmp_path: Path) -> None:
     # and the same log judged with the packaged DBC's rates is off
     status, problems, _ = judge(entry, {}, 1.0, faults=False)
     assert status == "degraded" and any("ValveCommandA at 142.9 Hz, outside 100 Hz" in p for p in problems)
+
+
+def test_a_lockstep_run_over_its_own_bus_is_judged_on_that_bus_too() -> None:
+    lockstep = {"timing": {"mode": "lockstep", "processes": True}}
+    dropped = {**lockstep, "bus": {"broker": {"frames_dropped": 7, "clients_total": 3}}}
+    status, problems, _ = judge(_entry(), dropped, 4.0, faults=False)
+    assert status == "degraded" and any("dropped 7 frame" in p for p in problems)
+    extra = {**lockstep, "bus": {"broker": {"clients_total": 4}}}
+    assert judge(_entry(), extra, 4.0, faults=False)[0] == "degraded"
+    # faster than real time is what a lockstep run is for: its own nodes' rate is no flood
+    fast = {**lockstep, "bus": {"broker": {"clients_total": 3, "floods": [{"client": "x", "frames_per_s": 1e5}]}}}
+    assert judge(_entry(), fast, 4.0, faults=False)[:2] == ("ok", [])
+    drops = {**lockstep, "recorder": {"kernel_drops": 3}}
+    assert "the recorder's socket dropped 3 frame(s)" in " ".join(judge(_entry(), drops, 4.0, faults=False)[1])

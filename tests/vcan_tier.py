@@ -127,12 +127,16 @@ class VcanTier:
         assert self.results is not None
         ihook = item.ihook
         ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
-        records = self.results.get(item.nodeid)
-        if not records:
-            why = self.guest_error or "the guest did not report this test"
+        records = list(self.results.get(item.nodeid) or [])
+        phases = {r["when"]: r["outcome"] for r in records}
+        # complete: setup failed or skipped, or a call and a teardown; anything less died in the guest
+        complete = phases.get("setup") in ("failed", "skipped") or {"call", "teardown"} <= phases.keys()
+        if not complete:
+            why = self.guest_error or "the guest did not report this test to its end"
             tail = "\n".join(self.guest_output.splitlines()[-30:])
-            records = [{"when": "call", "outcome": "failed", "duration": 0.0,
-                        "longrepr": f"vcan tier: {why}\n--- end of the guest's output ---\n{tail}"}]
+            records = [r for r in records if r["when"] == "setup"] + [
+                {"when": "call", "outcome": "failed", "duration": 0.0,
+                 "longrepr": f"vcan tier: {why}\n--- end of the guest's output ---\n{tail}"}]
         for rec in records:
             longrepr: Any = rec.get("longrepr")
             if rec["outcome"] == "skipped" and isinstance(longrepr, list):

@@ -123,7 +123,7 @@ class StampingBus:
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         msg = self.bus.recv(timeout)
-        if msg is not None and msg.arbitration_id in self.recv_ids and len(msg.data) == 8:
+        if msg is not None and msg.arbitration_id in self.recv_ids and len(msg.data) >= 8:
             now = self._clock()
             counter = alive_counter(msg.data)
             t, c = self.received[msg.arbitration_id]

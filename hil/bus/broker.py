@@ -16,7 +16,7 @@ from typing import Any
 from hil.bus.record import FLAG_ECHO, RECORD, check_host, notice, record_ok
 from hil.errors import BusError
 
-FLAGS_OFFSET = 12  #: byte of the flags in a record (after the float64 timestamp and the uint32 ID)
+FLAGS_OFFSET = struct.calcsize("<dI")  #: byte of the flags in a record (after the timestamp and the ID)
 
 MAX_CLIENTS = 16
 """Clients one broker serves at once; the next one is refused with a notice that says so."""
@@ -449,9 +449,13 @@ class Broker:
             self.stats["frames_out"] += count
             other.info["frames_out"] += count
             self._flush(other)
-        if echo is not None and len(client.outbuf) + len(echo) <= self.max_backlog:
-            client.outbuf += echo  # after the others' copies: the sender hears its frame once it is on the bus
-            self._flush(client)
+        if echo is not None:
+            if len(client.outbuf) + len(echo) <= self.max_backlog:
+                client.outbuf += echo  # after the others' copies: the sender hears its frame once it is on the bus
+                self._flush(client)
+            else:
+                self.stats["frames_dropped"] += len(echo) // size
+                client.info["frames_dropped"] += len(echo) // size
 
     def _flush(self, client: _Client) -> None:
         if client.outbuf:

@@ -36,6 +36,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     if not str(args.out).strip():
         raise ConfigError("--out '': give a log file, e.g. --out run.log")
     spec = bus_spec(args, may_start_broker=False)
+    if spec.kwargs.get("interface") == "socketcan":
+        spec.kwargs["fd"] = True  # a recorder hears everything: without it the kernel hides CAN FD frames
     out = Path(args.out)
     if out.parent and not out.parent.exists():
         raise ConfigError(f"--out {out}: directory {out.parent} does not exist; create it first")
@@ -121,11 +123,18 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
         print(f"recording a lockstep run on {spec.describe()} -> {out}; start the rig and the ECU now",
               file=sys.stderr, flush=True)
         try:
-            frames = record_lockstep(link, write, sched.every, start_timeout=float("inf"))
+            frames = record_lockstep(link, write, sched.every, start_timeout=float("inf"), flush=writer.file.flush)
         except can.CanError as err:
             raise BusError(f"recording stopped: the bus failed ({err}); the log keeps what came before") from err
+        except OSError as err:  # a full disk: what was written stays readable
+            raise ConfigError(f"--out {out}: writing the log failed ({err.strerror or err}); the file keeps what "
+                              "was written before (the last line may be cut); free space or choose another --out"
+                              ) from err
         finally:
-            writer.stop()
+            try:
+                writer.stop()
+            except OSError:
+                pass
         from hil.bus.kernel import socket_drops
 
         drops = socket_drops(bus)

@@ -76,7 +76,25 @@ def _verified_release(mirror: str, suite: str, work: Path) -> str:
     if res.returncode != 0:
         raise FetchError(f"{mirror}/dists/{suite}/InRelease: bad or unknown signature "
                          f"({res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode})")
-    return plain.read_text()
+    text = plain.read_text()
+    _check_valid_until(text, f"{mirror}/dists/{suite}/InRelease")
+    return text
+
+
+def _check_valid_until(release: str, where: str) -> None:
+    """Refuse a signed Release past its Valid-Until (an old release replayed to hold back fixes)."""
+    import email.utils
+    import time
+
+    for line in release.splitlines():
+        if line.startswith("Valid-Until:"):
+            try:
+                until = email.utils.parsedate_to_datetime(line.partition(":")[2].strip()).timestamp()
+            except (TypeError, ValueError) as err:
+                raise FetchError(f"{where}: unreadable Valid-Until ({line.strip()})") from err
+            if until < time.time():
+                raise FetchError(f"{where}: expired ({line.strip()}); the mirror is stale, try another --mirror")
+            return
 
 
 def _hash_of(release: str, name: str) -> str:
@@ -120,7 +138,10 @@ def _deb_data(deb: bytes) -> tarfile.TarFile:
         size = int(header[48:58].decode().strip())
         body = deb[pos + 60:pos + 60 + size]
         if name.startswith("data.tar"):
-            return tarfile.open(fileobj=io.BytesIO(body), mode="r:*")
+            try:
+                return tarfile.open(fileobj=io.BytesIO(body), mode="r:*")
+            except (tarfile.TarError, ValueError, EOFError, lzma.LZMAError) as err:
+                raise FetchError(f"the package's {name} cannot be read here ({err}); try another --suite") from err
         pos += 60 + size + (size & 1)
     raise FetchError("downloaded package has no data.tar member")
 
@@ -135,7 +156,12 @@ def _extract(tar: tarfile.TarFile, prefix: str, dest: Path) -> None:
         if ".." in Path(rel).parts:
             raise FetchError(f"package member {member.name} leaves the install directory")
         target.parent.mkdir(parents=True, exist_ok=True)
+        root = dest if rel else dest.parent  # a directory extracted into dest, or one file extracted as dest
+        if not target.parent.resolve().is_relative_to(root.resolve()):
+            raise FetchError(f"package member {member.name} leaves the install directory (through a link)")
         if member.issym():
+            if Path(member.linkname).is_absolute() or ".." in Path(member.linkname).parts:
+                raise FetchError(f"package link {member.name} -> {member.linkname} points outside the package")
             target.unlink(missing_ok=True)
             target.symlink_to(member.linkname)
         else:
@@ -193,6 +219,9 @@ def install(dest: Path | None = None, *, suite: str = DEFAULT_SUITE, mirror: str
             raise FetchError(f"patchelf failed: {res.stderr.strip()}")
         (staged / "installed.json").write_text(json.dumps(record, indent=2) + "\n")
         if dest.exists():
+            if any(dest.iterdir()) and not (dest / "installed.json").exists():
+                raise FetchError(f"{dest} exists and is not a kernel `hil guest setup` installed; give an empty "
+                                 "or new --dir (nothing was changed)")
             shutil.rmtree(dest)
         staged.rename(dest)
     say(f"installed {dest / 'linux.uml'}")

@@ -146,7 +146,7 @@ for i in {interfaces}; do ip link add dev "$i" type vcan && ip link set "$i" mtu
 if [ "$ok" = 1 ]; then
 {exports}
 cd {cwd} && {command} > {out} 2>&1
-echo $? > {rc}
+echo "$?" > {rc}
 else
 echo "guest set-up failed" > {rc}
 fi
@@ -221,10 +221,10 @@ def run(
         captured = bytearray()
         deadline = started + timeout
         assert proc.stdout is not None
-        try:
-            import selectors
+        import selectors
 
-            sel = selectors.DefaultSelector()
+        sel = selectors.DefaultSelector()
+        try:
             sel.register(proc.stdout, selectors.EVENT_READ)
             with open(out_file, "rb") as out:
                 while True:
@@ -248,6 +248,7 @@ def run(
             raise GuestError(f"the guest ran past {timeout:.0f} s and was killed; last output: "
                              + _tail(captured, console)) from None
         finally:
+            sel.close()
             _kill(proc)
         seconds = time.monotonic() - started
         output = captured.decode("utf-8", "replace")

@@ -149,7 +149,8 @@ class Node:
         self.epoch = epoch
         self._tx_counter: dict[str, int] = {}
         self._ids = {name: codec.frame_id(name) for name in codec.message_names}
-        self._fd = frozenset(name for name in codec.message_names if codec.is_fd(name))  # sent as CAN FD, BRS
+        self._fd = frozenset(name for name in codec.message_names if codec.is_fd(name))  # sent as CAN FD
+        self._brs = frozenset(name for name in self._fd if codec.brs(name))  # ... with the bit-rate switch
         self._rx: dict[int, _Rx] = {}
         for name, (period, grace) in consumed.items():
             if name in self._ids and codec.has_e2e(name):
@@ -205,7 +206,7 @@ class Node:
         self._tx_counter[name] = 0 if counter >= e2e.COUNTER_MAX else counter + 1
         fd = name in self._fd
         msg = can.Message(timestamp=self.epoch + t_s, arbitration_id=self._ids[name], data=data,
-                          is_extended_id=False, check=False, is_fd=fd, bitrate_switch=fd)
+                          is_extended_id=False, check=False, is_fd=fd, bitrate_switch=name in self._brs)
         try:
             self.bus.send(msg)
         except can.CanError:

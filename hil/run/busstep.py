@@ -33,7 +33,7 @@ from typing import Any
 
 import can
 
-from hil.errors import BusError
+from hil.errors import BusError, ConfigError
 from hil.wire import sync
 
 __all__ = ["Link", "LinkBus", "ecu_lockstep", "plant_lockstep", "record_lockstep"]
@@ -189,6 +189,9 @@ def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, e
                    hello_timeout: float | None = None, wait_recorder: bool = False) -> None:
     """The rig's side: ``step(k, t)`` runs plant tick ``k``; waits for the ECU (and with ``wait_recorder`` the
     recorder) where the kernel says it must."""
+    if ticks < 1:
+        raise ConfigError(f"a lockstep run of {ticks} plant ticks: give a duration of at least one tick "
+                          f"({link.tick * 1e3:g} ms)")
     link.follow_ticks = False
     limit = link.timeout if hello_timeout is None else hello_timeout
     deadline = time.monotonic() + limit
@@ -220,7 +223,7 @@ def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, e
 def ecu_lockstep(link: Link, step: Callable[[int, float], None], every: int, *,
                  hello_timeout: float | None = None) -> int:
     """The ECU's side: ``step(j, t)`` runs control step ``j``; returns the steps run (until the rig's END)."""
-    link.pump(lambda: link.hello or link.tick_done >= 0, "the rig's HELLO",
+    link.pump(lambda: link.hello, "the rig's HELLO",
               link.timeout if hello_timeout is None else hello_timeout)
     tick = link.tick
     j = 0

@@ -158,7 +158,10 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
             from hil.wire.codec import Codec, load_database
 
             checker = SequenceChecker(Codec(load_database(opts.dbc)))
-        with open_bus(bus_kw) as bus:
+        kw = dict(bus_kw)
+        if kw.get("interface") == "socketcan":
+            kw["fd"] = True  # a recorder hears everything: without it the kernel hides CAN FD frames from it
+        with open_bus(kw) as bus:
             writer = can.CanutilsLogWriter(log_path, channel="vcan0")
             rec = RecorderNode(bus, writer, (checker,) if checker is not None else ())
             try:
@@ -191,7 +194,7 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
         q.put(ChildMessage.failed("recorder", os.getpid(), err))
 
 
-def serve_in_process(channel_out: Any, stop: Any, port: int = 0) -> None:
+def serve_in_process(channel_out: Any, stop: Any, port: int = 0, max_rate: float | None = None) -> None:
     """Child-process target: serve a broker; put its channel on ``channel_out``, and its stats at the end.
 
     Stops when the ``stop`` event is set or the parent process goes away (no orphan brokers).
@@ -200,7 +203,7 @@ def serve_in_process(channel_out: Any, stop: Any, port: int = 0) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the bus goes down
     parent = os.getppid()
-    broker = Broker(port=port)
+    broker = Broker(port=port) if max_rate is None else Broker(port=port, max_rate=max_rate)
     channel_out.put(ChildMessage(Kind.BROKER, "broker", os.getpid(), broker.channel))
     broker.serve_forever(lambda: stop.is_set() or os.getppid() != parent)
     channel_out.put(ChildMessage(Kind.BROKER_STATS, "broker", os.getpid(), dict(broker.stats)))

@@ -149,12 +149,23 @@ def _check(f: Fault, where: str, codec: Any, channels: int | None = None) -> Fau
                 raise bad(f"message {f.message!r} is not in the DBC{hint}")
         if f.kind == "delay" and f.delay_ms <= 0:
             raise bad("needs 'delay_ms' > 0")
-        if f.kind == "wrong_dlc" and not 0 <= f.dlc <= 8:
-            raise bad(f"'dlc' {f.dlc} outside 0..8 (classic CAN)")
-        if f.kind == "wrong_dlc" and f.dlc == 8:
-            raise bad("'dlc' 8 is the right length; give 0..7")
-        if f.kind == "corrupt_payload" and not 0 <= f.bit <= 55:
-            raise bad(f"'bit' {f.bit} outside 0..55 (bytes 0..6; byte 7 is the CRC, use corrupt_crc)")
+        # the message's own length: 8 for classic CAN, more for a CAN FD message (--dbc fd)
+        length = 8
+        fd = False
+        if codec is not None:
+            length = codec.database.get_message_by_name(f.message).length
+            fd = codec.is_fd(f.message)
+        top = 64 if fd else 8
+        if f.kind == "wrong_dlc" and not 0 <= f.dlc <= top:
+            raise bad(f"'dlc' {f.dlc} outside 0..{top} ({'CAN FD' if fd else 'classic CAN'})")
+        if f.kind == "wrong_dlc" and fd and f.dlc not in (*range(9), 12, 16, 20, 24, 32, 48, 64):
+            raise bad(f"'dlc' {f.dlc} is no CAN FD length; give 0..8, 12, 16, 20, 24, 32, 48 or 64")
+        if f.kind == "wrong_dlc" and f.dlc == length:
+            raise bad(f"'dlc' {length} is the right length of {f.message}; give another")
+        last = 8 * (length - 1) - 1
+        if f.kind == "corrupt_payload" and not 0 <= f.bit <= last:
+            raise bad(f"'bit' {f.bit} outside 0..{last} (bytes 0..{length - 2}; byte {length - 1} is the CRC, use "
+                      "corrupt_crc)")
     if f.kind in INSERT_KINDS + BUS_KINDS:
         if f.node not in ROLES:
             raise bad(f"needs node = \"plant\" or \"ecu\" (the sender), got {f.node!r}")

@@ -46,7 +46,10 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
         codec = Codec(load_database(opts.dbc))
         sched = Schedule.from_codec(codec)
         ticks = sched.ticks(duration)
-        with open_bus(bus_kw, connect_timeout=5.0) as raw:
+        kw = dict(bus_kw)
+        if role == "recorder" and kw.get("interface") == "socketcan":
+            kw["fd"] = True  # the recorder hears CAN FD frames whatever the DBC
+        with open_bus(kw, connect_timeout=5.0) as raw:
             from hil.wire.dbcfile import dbc_fingerprint
 
             link = Link(raw, sched.tick, timeout=timeout, every=sched.every, fingerprint=dbc_fingerprint(opts.dbc),
@@ -61,7 +64,8 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
 
                 q.put(ChildMessage(Kind.READY, role, pid))
                 try:
-                    frames = record_lockstep(link, write, sched.every, start_timeout=READY_TIMEOUT_S + timeout)
+                    frames = record_lockstep(link, write, sched.every, start_timeout=READY_TIMEOUT_S + timeout,
+                                             flush=writer.file.flush)
                 finally:
                     writer.stop()
                 from hil.bus.kernel import socket_drops
@@ -115,7 +119,7 @@ def run_lockstep_processes(sc: Scenario, controller: str, out_dir: Path, spec: B
     pids: dict[str, int] = {"runner": os.getpid()}
     results: dict[str, Any] = {}
     bus_kw = dict(spec.kwargs)
-    bus_info: dict[str, Any] = {**spec.describe(), "lockstep": "processes, sync frames 0x7F2/0x7F3"}
+    bus_info: dict[str, Any] = {**spec.describe(), "lockstep": "processes, sync frames 0x7F2..0x7F4"}
     problems: list[str] = []
 
     def handle(msg: ChildMessage) -> None:
@@ -144,7 +148,8 @@ def run_lockstep_processes(sc: Scenario, controller: str, out_dir: Path, spec: B
     try:
         with sigterm_as_interrupt():
             if spec.start_broker:
-                spawn("broker", serve_in_process, q, sig.broker_stop)
+                # the run's own bus, in simulated time: faster than any real bus, so no per-client rate limit
+                spawn("broker", serve_in_process, q, sig.broker_stop, 0, 0)
                 wait_for("broker", {"broker"}, READY_TIMEOUT_S)
             spawn("recorder", lockstep_child, "recorder", bus_kw, sc, controller, table, duration, q, opts,
                   str(log_path), timeout)
@@ -158,6 +163,9 @@ def run_lockstep_processes(sc: Scenario, controller: str, out_dir: Path, spec: B
     except KeyboardInterrupt:
         interrupts.consume()
         interrupted = True
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not cut the clean-up short
     except HilError as err:
         problems.append(str(err))
     finally:
@@ -199,7 +207,7 @@ def run_lockstep_processes(sc: Scenario, controller: str, out_dir: Path, spec: B
         },
         "pids": pids,
         "bus": bus_info,
-        "recorder": {k: v for k, v in results.get("recorder", {"frames": 0}).items()},
+        "recorder": dict(results.get("recorder", {"frames": 0})),
         "cleanup": notes,
         "problems": problems,
         "nodes": nodes,

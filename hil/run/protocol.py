@@ -115,10 +115,15 @@ def wait_for(q: Any, procs: Sequence[Any], kind: Kind, roles: set[str], timeout:
             msg: ChildMessage = q.get(timeout=min(0.2, left))
         except queue.Empty:
             dead = [p for p in procs if p.exitcode is not None and p.name in pending]
-            if dead:
+            if not dead:
+                continue
+            # A child that said its last word and exited between our timeout and this check: what it put on the
+            # queue before exiting is in the pipe by now (its feeder thread is joined at exit), so read on briefly.
+            try:
+                msg = q.get(timeout=0.5)
+            except queue.Empty:
                 raise BusError(f"{label}{dead[0].name} exited with status {dead[0].exitcode} before being {kind}"
                                ) from None
-            continue
         on_message(msg)
         if msg.kind == kind or (kind == Kind.DONE and msg.kind == Kind.BROKER_STATS):
             pending.discard("broker" if msg.kind == Kind.BROKER_STATS else msg.role)

@@ -137,14 +137,15 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         if over > MAX_OVERRUN_FRACTION * (ticks + over):
             degraded.append(f"the plant missed {over} of its {ticks + over} deadlines, ran {ticks} (limit "
                             f"{MAX_OVERRUN_FRACTION:.1%})")
-        broker = info.get("bus", {}).get("broker", {})
+    broker = info.get("bus", {}).get("broker", {})
+    if broker:  # a local bus of the run's own, real time or lockstep across processes
         if broker.get("frames_dropped"):
             degraded.append(f"the local bus dropped {broker['frames_dropped']} frame(s)")
         clients = broker.get("clients_total")
         if clients is not None and clients > expected_clients:
             degraded.append(f"{clients} clients joined the local bus; the run has {expected_clients}: "
                             "someone else was on it")
-        for flood in broker.get("floods", []) or []:
+        for flood in (broker.get("floods", []) or []) if realtime else []:  # lockstep runs faster on purpose
             degraded.append(f"a client flooded the local bus: {flood.get('client')} at {flood.get('frames_per_s')} "
                             f"frames/s" if isinstance(flood, dict) else f"a client flooded the local bus: {flood}")
         if broker.get("clients_dropped_stalled"):

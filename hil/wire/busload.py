@@ -89,10 +89,14 @@ def bus_load(db: Database, bitrate: int = 500_000, channels: int = 4,
             continue
         extra: dict[str, Any] = {}
         if msg.is_fd:
+            from hil.wire.dbcfile import brs_of
+
             arb, data = fd_frame_bits(msg.length)
-            # the frame's time in nominal bit times: the data phase runs data_bitrate / bitrate times faster
-            bits = arb + data * bitrate / data_bitrate
-            extra = {"fd": True, "arbitration_bits": arb, "data_bits": data, "data_bitrate": data_bitrate}
+            rate = data_bitrate if brs_of(db, msg) else bitrate  # without BRS the data phase is nominal too
+            # the frame's time in nominal bit times: the data phase runs rate / bitrate times faster
+            bits = arb + data * bitrate / rate
+            extra = {"fd": True, "brs": rate != bitrate or brs_of(db, msg), "arbitration_bits": arb,
+                     "data_bits": data, "data_bitrate": rate}
         else:
             bits = worst_case_frame_bits(msg.length, msg.is_extended_frame)
         per_s = bits * 1000.0 / msg.cycle_time

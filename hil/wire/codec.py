@@ -267,6 +267,13 @@ class Codec:
         self._compiled(name)
         return bool(self._cantools[name].is_fd)
 
+    def brs(self, name: str) -> bool:
+        """True when CAN FD message ``name`` uses the bit-rate switch (``CANFD_BRS``, default 1)."""
+        from hil.wire.dbcfile import brs_of
+
+        self._compiled(name)
+        return brs_of(self.database, self._cantools[name])
+
     @property
     def has_fd(self) -> bool:
         """True when any message of the DBC is a CAN FD frame: the bus must be opened with ``fd=True``."""

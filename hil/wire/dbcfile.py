@@ -65,6 +65,20 @@ def dbc_fingerprint(path: str | os.PathLike[str] | None = None) -> int:
         raise DbcError(f"{source}: cannot read the DBC ({err.strerror or err})") from err
 
 
+def brs_of(db: Database, msg: Message) -> bool:
+    """Whether CAN FD message ``msg`` switches to the data bit rate: its ``CANFD_BRS`` attribute, else the DBC's
+    default for it, else yes (the usual FD set-up); False for a classic message."""
+    if not msg.is_fd:
+        return False
+    attr = (msg.dbc.attributes.get("CANFD_BRS") if msg.dbc is not None else None)
+    if attr is not None:
+        value = attr.value
+    else:
+        definition = db.dbc.attribute_definitions.get("CANFD_BRS") if db.dbc is not None else None
+        value = definition.default_value if definition is not None else 1
+    return str(value).strip() in ("1", "True", "true")
+
+
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
