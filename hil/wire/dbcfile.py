@@ -71,11 +71,13 @@ def brs_of(db: Database, msg: Message) -> bool:
     if not msg.is_fd:
         return False
     attr = (msg.dbc.attributes.get("CANFD_BRS") if msg.dbc is not None else None)
+    value: object = 1
     if attr is not None:
         value = attr.value
     else:
         definition = db.dbc.attribute_definitions.get("CANFD_BRS") if db.dbc is not None else None
-        value = definition.default_value if definition is not None else 1
+        if definition is not None and definition.default_value is not None:
+            value = definition.default_value
     return str(value).strip() in ("1", "True", "true")
 
 
