@@ -198,3 +198,11 @@ def _deb_tar() -> bytes:
         info.size = 1
         tar.addfile(info, io.BytesIO(b"K"))
     return buf.getvalue()
+
+
+def test_an_expired_release_is_said_not_refused() -> None:
+    release = "Suite: testing\nValid-Until: Fri, 06 Nov 2026 08:08:01 UTC\n"
+    assert fetch.expired_note(release, "R", now=1.8e9) is not None and "past its Valid-Until" in str(
+        fetch.expired_note(release, "R", now=1.8e9))
+    assert fetch.expired_note(release, "R", now=1.7e9) is None
+    assert fetch.expired_note("Suite: stable\n", "R") is None

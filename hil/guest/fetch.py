@@ -76,13 +76,16 @@ def _verified_release(mirror: str, suite: str, work: Path) -> str:
     if res.returncode != 0:
         raise FetchError(f"{mirror}/dists/{suite}/InRelease: bad or unknown signature "
                          f"({res.stderr.strip().splitlines()[-1] if res.stderr.strip() else res.returncode})")
-    text = plain.read_text()
-    _check_valid_until(text, f"{mirror}/dists/{suite}/InRelease")
-    return text
+    return plain.read_text()
 
 
-def _check_valid_until(release: str, where: str) -> None:
-    """Refuse a signed Release past its Valid-Until (an old release replayed to hold back fixes)."""
+def expired_note(release: str, where: str, now: float | None = None) -> str | None:
+    """A warning when the signed Release is past its Valid-Until, else None.
+
+    Not a refusal: snapshot and frozen mirrors (the project's CI machines reach one) serve an old, correctly
+    signed Release whose Valid-Until has passed, as apt's ``Check-Valid-Until=false`` users know. The signature
+    and every hash are still checked; what an expired Release cannot rule out is being held back on old
+    packages, and the warning says so."""
     import email.utils
     import time
 
@@ -90,11 +93,13 @@ def _check_valid_until(release: str, where: str) -> None:
         if line.startswith("Valid-Until:"):
             try:
                 until = email.utils.parsedate_to_datetime(line.partition(":")[2].strip()).timestamp()
-            except (TypeError, ValueError) as err:
-                raise FetchError(f"{where}: unreadable Valid-Until ({line.strip()})") from err
-            if until < time.time():
-                raise FetchError(f"{where}: expired ({line.strip()}); the mirror is stale, try another --mirror")
-            return
+            except (TypeError, ValueError):
+                return f"{where}: unreadable {line.strip()}"
+            if until < (time.time() if now is None else now):
+                return (f"note: {where} is past its {line.strip()} (a snapshot mirror?); its signature and hashes are "
+                        "checked, but it may hold back newer packages")
+            return None
+    return None
 
 
 def _hash_of(release: str, name: str) -> str:
@@ -189,6 +194,9 @@ def install(dest: Path | None = None, *, suite: str = DEFAULT_SUITE, mirror: str
         work = Path(tmp)
         say(f"checking {mirror}/dists/{suite}/InRelease")
         release = _verified_release(mirror, suite, work)
+        note = expired_note(release, f"{mirror}/dists/{suite}/InRelease")
+        if note:
+            say(note)
         index_name = "main/binary-amd64/Packages.xz"
         index_xz = _get(f"{mirror}/dists/{suite}/{index_name}")
         if hashlib.sha256(index_xz).hexdigest() != _hash_of(release, index_name):
