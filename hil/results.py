@@ -41,6 +41,8 @@ class ControllerSummary(_ControllerRequired, total=False):
 
     rmse_MPa: float
     rmse_MPa_by_channel: list[float]
+    rmse_true_MPa: float  #: the plant's true wheel pressures against the demand it sent (not from the bus)
+    rmse_true_MPa_by_channel: list[float]
     rmse_reference: str
     tracking: Tracking | None
     frames: dict[str, int]

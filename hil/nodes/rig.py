@@ -123,6 +123,12 @@ class PlantNode(Node):
         self._wheel_names = [f"WheelPressure{ch + 1}" for ch in range(self.n)]
         self.sensor_hook: SensorHook | None = None
         self.stats.update(tx_suppressed_nonfinite=0, tx_on_change=0, timeouts=0)
+        # tracking of the true wheel pressures against the demand this rig sent: the log's metric
+        # (hil.analysis.report.demand_tracking) on the plant's truth instead of the sensors' frames
+        self._held_demand: float | None = None  # [Pa] the newest demand sent while the scenario runs
+        self._true_sq = [0.0] * self.n
+        self._true_n = 0
+        self._true_done = False
 
     def scenario_time(self) -> float | None:
         """Scenario seconds at the start of the next tick; None while the rig waits for the ECU."""
@@ -236,6 +242,16 @@ class PlantNode(Node):
         elif flags_changed:
             self.stats["tx_on_change"] += 1
             self._send_status(t_s)
+        if self._held_demand is not None and not self._true_done:
+            # this tick's wheel pressures against the newest demand at or before them (a demand frame of this
+            # tick carries this tick's time, as in the log), from the first running frame to the end frame
+            d = self._held_demand
+            for ch, pw in enumerate(o.pw):
+                e = pw - d
+                self._true_sq[ch] += e * e
+            self._true_n += 1
+            if self.rig_state == RIG_END:
+                self._true_done = True
         if k // self._temp_ticks != self._slot100:
             self._slot100 = k // self._temp_ticks
             self.send(
@@ -257,6 +273,8 @@ class PlantNode(Node):
             t_next = t_sc + self.demand_period if state == RIG_RUN else t_sc
         self.rig_state = state
         now = self._demand_value(t_sc)
+        if state != RIG_WAIT:
+            self._held_demand = now
         ahead = self._demand_value(t_next)
         # channels the rig does not have get demand 0, so an ECU configured for more channels holds them open
         dem: dict[str, float] = {name: (now if ch < self.n else 0.0) for ch, name in enumerate(self._demand_names)}
@@ -284,5 +302,15 @@ class PlantNode(Node):
     def safety(self) -> dict[str, Any]:
         return {"timed_out": list(self.timed_out), "timeouts": self.stats["timeouts"],
                 "command_timeout_ms": self.timeout_ticks * self.tick_s * 1e3}
+
+    def true_tracking(self) -> dict[str, Any] | None:
+        """RMSE [MPa] of the true wheel pressures against the demand the rig sent, per channel and mean, over the
+        samples the log's metric uses (every tick from the first running demand frame to the end frame); None
+        before the scenario ran."""
+        if not self._true_n:
+            return None
+        by_ch = [math.sqrt(sq / self._true_n) / 1e6 for sq in self._true_sq]
+        return {"rmse_MPa_by_channel": by_ch, "rmse_MPa": sum(by_ch) / len(by_ch), "samples": self._true_n,
+                "ended_by_rig": self._true_done}
 
 

@@ -14,8 +14,12 @@ from hil.run.settings import ALL_CONTROLLERS
 
 def node_report(node: Any) -> dict[str, Any]:
     """What a node knows at the end of its life: stats, E2E counts and transitions, safe-state figures."""
-    return {"stats": dict(node.stats), "e2e": node.e2e_summary(), "safety": node.safety(),
-            "events": node.event_list()}
+    out = {"stats": dict(node.stats), "e2e": node.e2e_summary(), "safety": node.safety(),
+           "events": node.event_list()}
+    true = getattr(node, "true_tracking", None)
+    if callable(true):
+        out["true_tracking"] = true()
+    return out
 
 
 def merge_reports(role: str, reports: list[dict[str, Any]]) -> dict[str, Any]:

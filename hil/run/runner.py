@@ -65,6 +65,12 @@ def _analyse_job(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], m
     nodes = info.get("nodes", {})
     entry["events"] = write_events(run_dir, nodes)
     entry["nodes"] = {role: {k: v for k, v in rep.items() if k != "events"} for role, rep in nodes.items()}
+    true = nodes.get("plant", {}).get("true_tracking")
+    if true is not None and nodes["plant"].get("instances", 1) == 1:
+        # the plant's truth, not the sensors' frames: what no bus or sensor error hides (one plant instance
+        # only: a restarted rig starts its tally again)
+        entry["rmse_true_MPa"] = true["rmse_MPa"]
+        entry["rmse_true_MPa_by_channel"] = true["rmse_MPa_by_channel"]
     injections = info.get("injections", [])
     entry["injections"] = {"records": len(injections),
                            "events": len({r.get("event") for r in injections if r.get("action") != "skipped"})}
