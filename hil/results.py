@@ -119,6 +119,18 @@ class Table2Row(TypedDict):
     improvement_vs_pwm: float
 
 
+class Table2MethodRow(Table2Row, total=False):
+    """A paper method's row: also the paper's figure and the same scenario through the CAN nodes."""
+
+    paper_rmse_MPa: float
+    rmse_MPa_1kHz: float
+    rmse_true_MPa: float  #: no CAN, true wheel pressure
+    rmse_MPa_can: float  #: through the CAN nodes in lockstep (classic DBC), as the ECU decoded it
+    rmse_true_MPa_can: float  #: ... true wheel pressure
+    rmse_MPa_can_fd: float  #: through the CAN FD variant (--dbc fd)
+    rmse_true_MPa_can_fd: float
+
+
 class Table2(TypedDict):
     """table2.json (``rows``: the paper's methods and the printed-law variant)."""
 
@@ -126,7 +138,7 @@ class Table2(TypedDict):
     scenario: str
     seed: int
     rate_Hz: int
-    rows: list[Table2Row]
+    rows: list[Table2MethodRow]
 
 
 class CampaignController(TypedDict):

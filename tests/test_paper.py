@@ -66,6 +66,16 @@ def test_table2_smc_lpd_is_best(paper_dir: Path) -> None:
     assert ol[1] > 5 * ol[0] and ol[2] > 5 * ol[0]
 
 
+def test_table2_through_can(paper_dir: Path) -> None:
+    t = _table2(paper_dir)
+    for r in t.values():
+        # through CAN is no better than without it on the frames; the FD variant re-rounds less than classic
+        assert r["rmse_MPa_can"] > 0 and r["rmse_true_MPa_can"] > 0
+    s = t["smc-lpd"]
+    assert s["rmse_MPa_can_fd"] < s["rmse_MPa_can"]  # the 10 kPa wheel step of the classic frame costs
+    assert min(t.values(), key=lambda r: r["rmse_MPa_can"])["method"] == "smc-lpd"  # still the best through CAN
+
+
 def test_table2_smc_lpd_rmse_target(paper_dir: Path) -> None:
     t = _table2(paper_dir)
     assert t["smc-lpd"]["rmse_MPa"] <= 1e-2

@@ -240,11 +240,20 @@ def table2(ctx: Context, plt: Any, out: Path) -> dict[str, Any]:
     runs = {m: ctx.tracking(m) for m in TABLE2_METHODS}
     pwm = runs["pwm"].rmse()
     rows: list[dict[str, Any]] = []
+    from hil.run.lockstep import can_tracking
+
+    sc = scenario("tracking")
     for m, r in runs.items():
+        # the same scenario through the CAN nodes in lockstep, classic DBC and the CAN FD variant
+        can = can_tracking(sc, m, table=ctx.table)
+        fd = can_tracking(sc, m, table=ctx.table, dbc="fd")
         rows.append({"method": m, "rmse_MPa": r.rmse() / MPA,
                      "rmse_MPa_by_channel": [v / MPA for v in r.rmse_by_channel()],
                      "improvement_vs_pwm": 1.0 - r.rmse() / pwm, "paper_rmse_MPa": PAPER_TABLE2[m],
-                     "rmse_MPa_1kHz": r.rmse(rate="tick") / MPA})
+                     "rmse_MPa_1kHz": r.rmse(rate="tick") / MPA,
+                     "rmse_true_MPa": r.rmse(measured=False) / MPA,
+                     "rmse_MPa_can": can["rmse_MPa_can"], "rmse_true_MPa_can": can["rmse_true_MPa_can"],
+                     "rmse_MPa_can_fd": fd["rmse_MPa_can"], "rmse_true_MPa_can_fd": fd["rmse_true_MPa_can"]})
     printed = ctx.tracking("smc-lpd-printed")
     extra = [{"method": "smc-lpd-printed", "rmse_MPa": printed.rmse() / MPA,
               "rmse_MPa_by_channel": [v / MPA for v in printed.rmse_by_channel()],
@@ -349,6 +358,11 @@ def table2_text(data: dict[str, Any]) -> str:
     for r in data.get("variants", []):
         lines.append(f"{r['method']:<16}{r['rmse_MPa']:>12.3e}{r['improvement_vs_pwm'] * 100:>8.1f}%{'':>12}{'':>14}"
                      "   " + ", ".join(f"{v:.4f}" for v in r["rmse_MPa_by_channel"]))
+    lines.append("through the CAN nodes (lockstep; on CAN / true pressure) [MPa]:")
+    lines.append(f"{'method':<16}{'no CAN true':>12}{'classic':>11}{'true':>11}{'CAN FD':>11}{'true':>11}")
+    for r in data["rows"]:
+        lines.append(f"{r['method']:<16}{r['rmse_true_MPa']:>12.3e}{r['rmse_MPa_can']:>11.3e}"
+                     f"{r['rmse_true_MPa_can']:>11.3e}{r['rmse_MPa_can_fd']:>11.3e}{r['rmse_true_MPa_can_fd']:>11.3e}")
     return "\n".join(lines)
 
 

@@ -143,3 +143,50 @@ def run_lockstep(
         "nodes": nodes,
         "injections": inj.records,
     }
+
+
+def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[str, float] | None = None,
+                 dbc: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """The scenario through the CAN nodes in lockstep (in memory, no log), judged with the 100 Hz metric of
+    :meth:`hil.sim.lockstep.RunResult.rmse`: at every ECU step after the first, the wheel pressure the ECU
+    decoded from PlantPressures against the reference of that step (``rmse_MPa_can``), and the plant's true
+    wheel pressure of the tick before against the same reference (``rmse_true_MPa_can``); mean over channels.
+    """
+    import math
+
+    from hil.bus.sim import SimHub
+    from hil.nodes import EcuNode, PlantNode
+    from hil.wire.codec import Codec, load_database
+
+    codec = Codec(load_database(dbc))
+    sched = Schedule.from_codec(codec)
+    hub = SimHub()
+    plant = PlantNode(hub.bus(), codec, sc)
+    ecu = EcuNode(hub.bus(), codec, sc.channels, controller, table=table, params=params)
+    n = sc.channels
+    sq_can = [0.0] * n
+    sq_true = [0.0] * n
+    count = [0]
+
+    def ecu_step(j: int, t: float) -> None:
+        true_pw = list(plant.outputs.pw)  # the plant's tick before this step (the kernel's order)
+        ecu.step(t)
+        if j == 0:
+            return
+        for ch in range(n):
+            ref = ecu.refs[ch]
+            sq_can[ch] += (ecu.pw[ch] - ref) ** 2
+            sq_true[ch] += (true_pw[ch] - ref) ** 2
+        count[0] += 1
+
+    try:
+        simulate(sched, sched.ticks(sc.duration), ecu=ecu_step, plant=lambda k, t: plant.step(t))
+    finally:
+        plant.bus.shutdown()
+        ecu.bus.shutdown()
+    m = max(1, count[0])
+    can_by = [math.sqrt(v / m) / 1e6 for v in sq_can]
+    true_by = [math.sqrt(v / m) / 1e6 for v in sq_true]
+    return {"rmse_MPa_can": sum(can_by) / n, "rmse_MPa_can_by_channel": can_by,
+            "rmse_true_MPa_can": sum(true_by) / n, "rmse_true_MPa_can_by_channel": true_by, "steps": count[0],
+            "safe_entries": ecu.stats["safe_entries"]}
