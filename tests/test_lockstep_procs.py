@@ -233,3 +233,36 @@ def test_a_run_shorter_than_one_tick_is_refused() -> None:
     link, wire = _link([], "rig")
     with wire, pytest.raises(ConfigError, match="at least one tick"):
         plant_lockstep(link, lambda k, t: None, 0, 10)
+
+
+def test_a_rig_that_waits_for_the_recorder_waits_even_when_it_comes_last(tmp_path: Path, reference: bytes) -> None:
+    bus = start("bus")
+    procs = [bus]
+    try:
+        assert bus.stdout is not None
+        channel = bus.stdout.readline().strip()
+        common = ["--bus", "local", "-c", channel]
+        procs.append(start("plant", "--lockstep", "--wait-recorder", *common, "--duration", "1.5"))
+        procs.append(start("ecu", "--lockstep", *common, "--channels", "3"))
+        time.sleep(2.0)  # rig and ECU up; nothing may have started without the recorder
+        log = tmp_path / "late.log"
+        procs.append(start("record", "--lockstep", *common, "--out", str(log)))
+        for p in procs[1:]:
+            p.wait(timeout=120)
+            assert p.returncode == 0, p.stderr.read() if p.stderr else ""
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    assert log.read_bytes() == reference  # the ECU's step-0 frames included
+
+
+def test_a_recorder_hello_carries_its_dbc_and_a_waiting_rig_checks_it() -> None:
+    hello = can.Message(arbitration_id=sync.RECORDED_ID, data=sync.encode(0, sync.HELLO, 0x111111),
+                        is_extended_id=False)
+    link, wire = _link([hello], "rig", fingerprint=0x222222)
+    with wire, pytest.raises(BusError, match="the recorder's DBC is not the rig's"):
+        link.pump(lambda: link.recorder_hello, "recorder")
+    link, wire = _link([hello], "ecu", fingerprint=0x222222)  # the ECU does not care about recorders
+    with wire:
+        assert not link.pump(lambda: False, "", 0.2, soft=True) and not link.hello

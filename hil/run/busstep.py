@@ -63,6 +63,7 @@ class Link:
         self.step_done = -1
         self.recorded = -1
         self.hello = False
+        self.recorder_hello = False  # a recorder said it is on the bus
         self.end_tick: int | None = None
         self.sync_frames = 0
         self.sync_gaps = 0  # sync indices that never arrived (a lost frame)
@@ -76,6 +77,14 @@ class Link:
             s = sync.decode(fid, bytes(msg.data))
             self.sync_frames += 1
             if s.hello:
+                if fid == sync.RECORDED_ID:  # a recorder on the bus: only a rig that waits for it cares
+                    if self.role == "rig":
+                        if self.fingerprint is not None and s.fingerprint != self.fingerprint:
+                            raise BusError(f"lockstep: the recorder's DBC is not the rig's (fingerprint "
+                                           f"{s.fingerprint:06x}, ours {self.fingerprint:06x}); give both the "
+                                           "same --dbc")
+                        self.recorder_hello = True
+                    return
                 if self.fingerprint is not None and s.fingerprint != self.fingerprint:
                     raise BusError(f"lockstep: the rig's DBC is not this {self.role}'s (fingerprint "
                                    f"{s.fingerprint:06x}, ours {self.fingerprint:06x}); give both the same --dbc")
@@ -199,6 +208,9 @@ def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, e
     def joined() -> bool:
         return link.step_done >= 0 and (not wait_recorder or link.recorded >= 0)
 
+    if wait_recorder:  # no HELLO before a recorder listens: the ECU starts on the HELLO
+        link.pump(lambda: link.recorder_hello, "a recorder's HELLO (`hil record --lockstep`, started first)",
+                  limit)
     while not joined():  # HELLO until the ECU's step 0 (and the recorder) are in
         if time.monotonic() > deadline:
             who = "no ECU" if link.step_done < 0 else "no recorder"
@@ -266,9 +278,21 @@ def record_lockstep(link: Link, write: Callable[[can.Message], None], every: int
                 acked = j
         return link.end_tick is not None
 
-    # the first frame may be a while: the other processes are being started
-    link.pump(lambda: bool(q) or link.hello or link.sync_frames > 0, "the first frame of the run",
-              start_timeout)
+    # the first frame may be a while: the other processes are being started. Meanwhile say we are here (a rig
+    # that waits for a recorder sends its HELLO only after this one)
+    limit = link.timeout if start_timeout is None else start_timeout
+    deadline = time.monotonic() + limit
+
+    def begun() -> bool:
+        return bool(q) or link.hello or link.tick_done >= 0 or link.step_done >= 0
+
+    while not begun():
+        if time.monotonic() > deadline:
+            raise BusError(f"lockstep: the first frame of the run did not come within {limit:g} s; start the rig "
+                           "and the ECU on this bus")
+        if acknowledge:
+            link.send_sync(sync.RECORDED_ID, 0, sync.HELLO)
+        link.pump(begun, "", HELLO_EVERY_S, soft=True)
     while True:
         if drain():
             return written

@@ -5,14 +5,16 @@ Three harness frames, outside the DBC like the soak's sequence frames (the syste
 * ``LockstepTick`` (0x7F2), from the rig after all its frames of plant tick ``k``: "tick k is done";
 * ``LockstepStep`` (0x7F3), from the ECU after all its frames of control step ``j``: "step j is done";
 * ``LockstepRecorded`` (0x7F4), from a recorder that asks the rig to wait for it: "everything up to the start
-  of step j is written" (index ``j``). This is the recorder's flow control: a passive reader that falls behind
+  of step j is written" (index ``j``); with the HELLO flag, sent every 0.1 s until the rig's HELLO comes: "a
+  recorder is on the bus" (a rig started with ``wait_recorder`` sends no HELLO before it, so the ECU cannot
+  start before the recorder listens). This is the recorder's flow control: a passive reader that falls behind
   loses frames at a full socket queue (measured in the UML guest: 113 frames in a 2 s run), one that the rig
   waits for cannot.
 
 Payload, 8 bytes: ``uint32 index`` (little endian), ``uint8 flags`` (1 = HELLO: the rig is on the bus and waits
 for the ECU's step 0, index 0; 2 = END: tick ``index`` was the run's last), then three bytes: zero, except in a
-HELLO, where they carry the rig's DBC fingerprint (:func:`fingerprint`: the ECU and the recorder refuse a rig
-whose DBC is not theirs). A frame with another length, unknown flags or non-zero padding is malformed: the
+HELLO, where they carry the sender's DBC fingerprint (:func:`fingerprint`: the ECU and the recorder refuse a rig
+whose DBC is not theirs, a waiting rig a recorder whose DBC is not its). A frame with another length, unknown flags or non-zero padding is malformed: the
 receiver stops with a clear error rather than guess a time.
 
 Pure: no I/O.
@@ -68,11 +70,11 @@ def encode(index: int, flags: int = 0, fingerprint: int = 0) -> bytes:
 def decode(frame_id: int, data: bytes) -> Sync:
     """The sync frame's content; :class:`BusError` naming what is wrong if it is malformed."""
     data = bytes(data)
-    hello = len(data) == 8 and frame_id == TICK_ID and data[4] == HELLO
+    hello = len(data) == 8 and frame_id in (TICK_ID, RECORDED_ID) and data[4] == HELLO
     if len(data) != 8 or (any(data[5:]) and not hello):
         raise BusError(f"malformed lockstep sync frame {frame_id:#x}#{data.hex().upper()}: "
                        "8 bytes with zero padding expected; is another program using IDs 0x7F2..0x7F4?")
     index, flags = _FMT.unpack(data)
-    if flags & ~(HELLO | END) or (flags & HELLO and frame_id != TICK_ID):
+    if flags & ~(HELLO | END) or (flags & HELLO and frame_id == STEP_ID):
         raise BusError(f"lockstep sync frame {frame_id:#x} with unknown flags {flags:#x}")
     return Sync(frame_id, index, flags, int.from_bytes(data[5:], "little") if hello else 0)
