@@ -14,8 +14,8 @@ Three harness frames, outside the DBC like the soak's sequence frames (the syste
 Payload, 8 bytes: ``uint32 index`` (little endian), ``uint8 flags`` (1 = HELLO: the rig is on the bus and waits
 for the ECU's step 0, index 0; 2 = END: tick ``index`` was the run's last), then three bytes: zero, except in a
 HELLO, where they carry the sender's DBC fingerprint (:func:`fingerprint`: the ECU and the recorder refuse a rig
-whose DBC is not theirs, a waiting rig a recorder whose DBC is not its). A frame with another length, unknown flags or non-zero padding is malformed: the
-receiver stops with a clear error rather than guess a time.
+whose DBC is not theirs, a waiting rig a recorder whose DBC is not its own). A frame with another length,
+unknown flags or non-zero padding is malformed: the receiver stops with a clear error rather than guess a time.
 
 Pure: no I/O.
 """
