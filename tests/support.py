@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import can
+
 
 def marked_pids(marker: str) -> list[int]:
     """PIDs of live processes whose environment carries HIL_TEST_MARKER=marker (children inherit it)."""
@@ -19,3 +21,19 @@ def marked_pids(marker: str) -> list[int]:
         if tag in env.split(b"\0"):
             found.append(int(entry.name))
     return found
+
+
+class FakeBus(can.BusABC):
+    """A python-can bus for unit tests: keeps what is sent (``sent``), hands out what the test queued
+    (``incoming``, oldest first), never waits."""
+
+    def __init__(self, incoming: list[can.Message] | None = None) -> None:
+        self.sent: list[can.Message] = []
+        self.incoming: list[can.Message] = incoming if incoming is not None else []
+        super().__init__(channel="fake")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (self.incoming.pop(0) if self.incoming else None), False

@@ -101,7 +101,7 @@ def test_an_fd_run_in_lockstep_across_processes_is_the_in_process_one(tmp_path: 
 
 
 def test_a_message_without_the_bit_rate_switch_is_counted_and_sent_at_the_nominal_rate(tmp_path: Path) -> None:
-    import can
+    from support import FakeBus
 
     from hil.nodes.base import Node
 
@@ -113,19 +113,7 @@ def test_a_message_without_the_bit_rate_switch_is_counted_and_sent_at_the_nomina
     codec = Codec(db)
     assert not codec.brs("PlantPressures")
 
-    class Wire(can.BusABC):
-        sent: list[can.Message] = []
-
-        def __init__(self, **kw: object) -> None:
-            super().__init__(**kw)
-
-        def send(self, msg: can.Message, timeout: float | None = None) -> None:
-            self.sent.append(msg)
-
-        def _recv_internal(self, timeout: float | None) -> tuple[None, bool]:
-            return None, False
-
-    with Wire(channel="x") as wire:
+    with FakeBus() as wire:
         node = Node(wire, codec, 0.0, {})
         node.send("PlantPressures", {"MasterPressure": 1e6}, 0.0)
         (msg,) = wire.sent

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import can
 import numpy as np
+from support import FakeBus
 
 from hil.analysis.latency import COUNTERS, StampingBus, alive_counter, join_e2e
 
@@ -69,19 +70,7 @@ def test_join_counts_lost_commands_and_skips_unanswered_ones() -> None:
     assert parts["total"].tolist() == expected[1:]
 
 
-class _Fake(can.BusABC):
-    """Keeps what is sent; hands out what the test queued."""
-
-    def __init__(self) -> None:
-        self.sent: list[can.Message] = []
-        self.incoming: list[can.Message] = []
-        super().__init__(channel="fake")
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(msg)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return (self.incoming.pop(0) if self.incoming else None), False
+_Fake = FakeBus
 
 
 def test_stamping_bus_records_counters_and_the_answered_sample() -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import can
 import pytest
+from support import FakeBus
 
 from hil.errors import BusError
 from hil.run.busstep import Link
@@ -29,6 +30,37 @@ def hil(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
 def start(*args: str) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "hil.cli", *args], cwd=ROOT, env=ENV, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+class Apart:
+    """A `hil bus` of its own and the parts a test starts on it, as a user would in separate terminals; every
+    process is killed when the block ends, whatever happened."""
+
+    def __init__(self) -> None:
+        self.procs: list[subprocess.Popen[str]] = []
+
+    def __enter__(self) -> Apart:
+        bus = self.start("bus")
+        assert bus.stdout is not None
+        self.channel = bus.stdout.readline().strip()
+        self.common = ["--bus", "local", "-c", self.channel]
+        return self
+
+    def start(self, *args: str) -> subprocess.Popen[str]:
+        p = start(*args)
+        self.procs.append(p)
+        return p
+
+    def all_succeed(self) -> None:
+        """Every part but the bus ends by itself with status 0."""
+        for p in self.procs[1:]:
+            p.wait(timeout=120)
+            assert p.returncode == 0, p.stderr.read() if p.stderr else ""
+
+    def __exit__(self, *exc: object) -> None:
+        for p in self.procs:
+            p.kill()
+            p.wait()
 
 
 @pytest.fixture(scope="module")
@@ -59,43 +91,24 @@ def test_hil_run_lockstep_over_the_local_bus_gives_the_in_process_frames(tmp_pat
 @pytest.mark.parametrize("order", [("ecu", "plant"), ("plant", "ecu")])
 def test_parts_launched_apart_in_either_order_give_the_same_log(tmp_path: Path, reference: bytes,
                                                                order: tuple[str, str]) -> None:
-    bus = start("bus")
-    procs: list[subprocess.Popen[str]] = [bus]
-    try:
-        assert bus.stdout is not None
-        channel = bus.stdout.readline().strip()
-        log = tmp_path / "log.txt"
-        common = ["--bus", "local", "-c", channel]
-        procs.append(start("record", "--lockstep", *common, "--out", str(log)))
+    log = tmp_path / "log.txt"
+    with Apart() as rig:
+        rig.start("record", "--lockstep", *rig.common, "--out", str(log))
         time.sleep(1.0)  # the recorder must be on the bus before the rig starts
-        cmds = {"plant": ["plant", "--lockstep", "--wait-recorder", *common, "--duration", "1.5"],
-                "ecu": ["ecu", "--lockstep", *common, "--channels", "3"]}
-        first = start(*cmds[order[0]])
-        procs.append(first)
+        cmds = {"plant": ["plant", "--lockstep", "--wait-recorder", *rig.common, "--duration", "1.5"],
+                "ecu": ["ecu", "--lockstep", *rig.common, "--channels", "3"]}
+        rig.start(*cmds[order[0]])
         time.sleep(1.5)  # the first one waits for the other
-        second = start(*cmds[order[1]])
-        procs.append(second)
-        for p in procs[1:]:
-            p.wait(timeout=120)
-            assert p.returncode == 0, p.stderr.read() if p.stderr else ""
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
+        rig.start(*cmds[order[1]])
+        rig.all_succeed()
     assert log.read_bytes() == reference
 
 
 def test_a_rig_without_an_ecu_says_so_after_the_timeout(tmp_path: Path) -> None:
-    bus = start("bus")
-    try:
-        assert bus.stdout is not None
-        channel = bus.stdout.readline().strip()
+    with Apart() as rig:
         t0 = time.monotonic()
-        res = hil("plant", "--lockstep", "--bus", "local", "-c", channel, "--duration", "1", "--sync-timeout", "1.5")
+        res = hil("plant", "--lockstep", *rig.common, "--duration", "1", "--sync-timeout", "1.5")
         assert time.monotonic() - t0 < 30
-    finally:
-        bus.kill()
-        bus.wait()
     assert res.returncode == 2
     assert "no ECU answered the rig's hello within 1.5 s" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
@@ -120,17 +133,7 @@ def test_lockstep_with_faults_over_a_bus_is_refused_with_the_way_out(tmp_path: P
 # --------------------------------------------------------------------------- the protocol, without processes
 
 
-class _Wire(can.BusABC):
-    def __init__(self, frames: list[can.Message]) -> None:
-        self.frames = frames
-        self.sent: list[can.Message] = []
-        super().__init__(channel="test")
-
-    def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.sent.append(msg)
-
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return (self.frames.pop(0) if self.frames else None), False
+_Wire = FakeBus  # the frames given are what the link reads, in order
 
 
 def _tick(k: int, flags: int = 0) -> can.Message:
@@ -206,22 +209,12 @@ def test_a_rig_with_another_dbc_is_refused_at_its_hello() -> None:
 
 
 def test_rig_and_ecu_with_different_dbcs_fail_at_once(tmp_path: Path) -> None:
-    bus = start("bus")
-    procs = [bus]
-    try:
-        assert bus.stdout is not None
-        channel = bus.stdout.readline().strip()
-        common = ["--bus", "local", "-c", channel, "--sync-timeout", "5"]
-        ecu = start("ecu", "--lockstep", *common, "--channels", "3")
-        procs.append(ecu)
-        plant = start("plant", "--lockstep", *common, "--dbc", "fd", "--duration", "1")
-        procs.append(plant)
+    with Apart() as rig:
+        common = [*rig.common, "--sync-timeout", "5"]
+        ecu = rig.start("ecu", "--lockstep", *common, "--channels", "3")
+        plant = rig.start("plant", "--lockstep", *common, "--dbc", "fd", "--duration", "1")
         _, err = ecu.communicate(timeout=60)
         plant.communicate(timeout=60)
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
     assert ecu.returncode == 2 and "the rig's DBC is not this ecu's" in err, err
     assert plant.returncode != 0
 
@@ -236,24 +229,13 @@ def test_a_run_shorter_than_one_tick_is_refused() -> None:
 
 
 def test_a_rig_that_waits_for_the_recorder_waits_even_when_it_comes_last(tmp_path: Path, reference: bytes) -> None:
-    bus = start("bus")
-    procs = [bus]
-    try:
-        assert bus.stdout is not None
-        channel = bus.stdout.readline().strip()
-        common = ["--bus", "local", "-c", channel]
-        procs.append(start("plant", "--lockstep", "--wait-recorder", *common, "--duration", "1.5"))
-        procs.append(start("ecu", "--lockstep", *common, "--channels", "3"))
+    log = tmp_path / "late.log"
+    with Apart() as rig:
+        rig.start("plant", "--lockstep", "--wait-recorder", *rig.common, "--duration", "1.5")
+        rig.start("ecu", "--lockstep", *rig.common, "--channels", "3")
         time.sleep(2.0)  # rig and ECU up; nothing may have started without the recorder
-        log = tmp_path / "late.log"
-        procs.append(start("record", "--lockstep", *common, "--out", str(log)))
-        for p in procs[1:]:
-            p.wait(timeout=120)
-            assert p.returncode == 0, p.stderr.read() if p.stderr else ""
-    finally:
-        for p in procs:
-            p.kill()
-            p.wait()
+        rig.start("record", "--lockstep", *rig.common, "--out", str(log))
+        rig.all_succeed()
     assert log.read_bytes() == reference  # the ECU's step-0 frames included
 
 
