@@ -1,6 +1,6 @@
 """Control laws of the ECU, pure (no I/O, no clock), found by name in a registry."""
 
-from ecu import lpd, pwm, smc  # noqa: F401  (registers the controllers)
+from ecu import adaptive, lpd, pwm, smc  # noqa: F401  (registers the controllers)
 from ecu.base import (
     ECU_PERIOD,
     I_MAX,
@@ -12,6 +12,7 @@ from ecu.base import (
     Controller,
     Measurement,
     controller_defaults,
+    controller_input_window,
     controller_names,
     make_controller,
 )
@@ -19,5 +20,6 @@ from ecu.calibration import CalibrationTable
 
 __all__ = [
     "ECU_PERIOD", "I_MAX", "MODE_CURRENT", "MODE_OFF", "MODE_PWM", "SAFE_COMMAND", "CalibrationTable",
-    "Command", "Controller", "Measurement", "controller_defaults", "controller_names", "make_controller",
+    "Command", "Controller", "Measurement", "controller_defaults", "controller_input_window", "controller_names",
+    "make_controller",
 ]

@@ -46,6 +46,10 @@ class Controller(ABC):
     name: ClassVar[str] = ""
     #: tunable parameters and their defaults; unknown keyword arguments are rejected
     defaults: ClassVar[dict[str, float]] = {}
+    #: how much of the newest sensor data the law's input is fitted to [s] (0: the newest reading alone).
+    #: The ECU draws a straight line through the readings of this window and hands the law its value at the
+    #: newest one: the sensor noise averaged down without the lag of a mean.
+    input_window_s: ClassVar[float] = 0.0
 
     def __init__(self, period: float = ECU_PERIOD, **params: float) -> None:
         unknown = sorted(set(params) - set(self.defaults))
@@ -116,6 +120,11 @@ def controller_defaults(name: str) -> dict[str, float]:
     """The tunable parameters of a registered law and their defaults (empty for an unknown name)."""
     factory = _REGISTRY.get(name)
     return dict(getattr(factory, "defaults", {}))
+
+
+def controller_input_window(name: str) -> float:
+    """A registered law's :attr:`Controller.input_window_s` [s] (0 for an unknown name)."""
+    return float(getattr(_REGISTRY.get(name), "input_window_s", 0.0))
 
 
 def make_controller(name: str, **kwargs: Any) -> Controller:

@@ -109,17 +109,22 @@ class _SmcLpdBase(_SmcBase):
         self.table = table or default_table()
         super().__init__(**kw)
 
+    def line(self, meas: Measurement) -> tuple[float, float]:
+        """Eq (21)'s line for this step: (slope [A/Pa], offset [A]), here the calibration table's."""
+        return self.table.slope, self.table.offset
+
     def step(self, meas: Measurement) -> Command:
         p = self.params
         e = (meas.pw - meas.pw_ref) / MPA  # eq (23), MPa
         dpw, dref = self._rates(meas)
+        slope, offset = self.line(meas)
         # Anti-windup: do not integrate while the command sits on a limit and the error pushes further.
         sat_hi = self._sat > 0 and e > 0.0
         sat_lo = self._sat < 0 and e < 0.0
         stuck = self._stuck(meas, e)
         S = self.surface.update(e, self.period, freeze=sat_hi or sat_lo or stuck)  # eq (24)
         self._S = S
-        slope_mpa = self.table.slope * MPA  # A per MPa: pi Rv^2 cos^2 a / Ki
+        slope_mpa = slope * MPA  # A per MPa: pi Rv^2 cos^2 a / Ki
         deriv = self.derivative_sign * p["d_gain"] * (dref - dpw) / p["lam"]
         hold = (meas.pm - (meas.pw_ref if p["ff_ref"] else meas.pw)) / MPA
         if p["lead_s"] > 0.0:
@@ -129,7 +134,7 @@ class _SmcLpdBase(_SmcBase):
             h.append(meas.pm)
             dpm = (h[-1] - h[0]) / MPA / (self.period * (len(h) - 1)) if len(h) > 1 else 0.0
             hold += p["lead_s"] * (dpm - dref)
-        i_eq = slope_mpa * (deriv + hold) + self.table.offset  # eq (27)
+        i_eq = slope_mpa * (deriv + hold) + offset  # eq (27)
         i_sw = p["k"] * S  # eq (29), continuous term
         return self._finish(i_eq + i_sw, e=e, i_eq=i_eq, i_sw=i_sw, deriv=deriv, dpw=dpw, dref=dref)
 
@@ -152,6 +157,9 @@ class SmcLpd(_SmcLpdBase):
     #: the measured changes against eq (29) as printed; docs/model.md gives the RMSE of each step
     defaults = {**_SmcLpdBase.defaults, "lam": 200.0, "k": 0.02, "d_gain": 0.0, "ff_ref": 1.0,
                 "rise_thr_MPa": 0.003, "rise_window": 10.0, "lead_s": 0.015}
+    #: one control period of readings: its near dead-beat integral (k lambda T = 0.04 A/MPa per period, about
+    #: 0.9 of an error corrected each step) otherwise turns each reading's noise into a current step
+    input_window_s = 0.01
 
 
 @register

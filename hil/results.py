@@ -120,15 +120,21 @@ class Table2Row(TypedDict):
 
 
 class Table2MethodRow(Table2Row, total=False):
-    """A paper method's row: also the paper's figure and the same scenario through the CAN nodes."""
+    """A method's row: also the paper's figure (None for this project's adaptive law) and the same scenario
+    through the CAN nodes."""
 
-    paper_rmse_MPa: float
+    paper_rmse_MPa: float | None
     rmse_MPa_1kHz: float
     rmse_true_MPa: float  #: no CAN, true wheel pressure
-    rmse_MPa_can: float  #: through the CAN nodes in lockstep (classic DBC), as the ECU decoded it
+    #: through the CAN nodes in lockstep (classic DBC): what the ECU measured (the decoded frame less the
+    #: sensor zero it learnt at the standstill)
+    rmse_MPa_can: float
+    rmse_MPa_frames_can: float  #: ... the decoded frames alone
     rmse_true_MPa_can: float  #: ... true wheel pressure
     rmse_MPa_can_fd: float  #: through the CAN FD variant (--dbc fd)
+    rmse_MPa_frames_can_fd: float
     rmse_true_MPa_can_fd: float
+    identified_lines_can_fd: list[dict[str, float]]  #: smc-lpd-adaptive: each channel's line at the end
 
 
 class Table2(TypedDict):

@@ -113,6 +113,9 @@ class SensorParams:
     #: +/- offset_share * accuracy * full_scale); the rest is white noise with 3 sigma = the remainder
     offset_share: float = 0.5
     temp_resolution: float = 0.1  #: thermometer resolution [K]
+    #: how far below zero the output still reads, as a fraction of full scale (a ratiometric sensor's output
+    #: stage has headroom under its 0-MPa voltage), so a negative offset shows at rest and can be learnt
+    below_zero: float = 0.01
 
     @property
     def noise_sigma(self) -> float:
@@ -121,6 +124,11 @@ class SensorParams:
     @property
     def offset_max(self) -> float:
         return self.full_scale * self.accuracy * self.offset_share
+
+    @property
+    def floor(self) -> float:
+        """The lowest reading [Pa] (negative: -below_zero * full_scale)."""
+        return -self.below_zero * self.full_scale
 
     @property
     def lsb(self) -> float:

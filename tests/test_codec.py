@@ -115,21 +115,21 @@ def test_value_labels_are_accepted() -> None:
 
 
 def test_a_hair_beyond_the_limit_still_encodes() -> None:
-    # 10.2375 computed in Pa and scaled back can land one ulp above the DBC maximum.
-    above = math.nextafter(10.2375, math.inf)
+    # 10.1375 computed in Pa and scaled back can land one ulp above the DBC maximum.
+    above = math.nextafter(10.1375, math.inf)
     assert CODEC.encode("PlantPressures", {"MasterPressure": above}, 0) == CODEC.encode(
-        "PlantPressures", {"MasterPressure": 10.2375}, 0
+        "PlantPressures", {"MasterPressure": 10.1375}, 0
     )
 
 
 @pytest.mark.parametrize(
     ("value", "expected"),
     [
-        (math.nan, "PlantPressures.WheelPressure1 is NaN outside its range 0..10.23 MPa"),
-        (math.inf, "PlantPressures.WheelPressure1 is inf outside its range 0..10.23 MPa"),
-        (-math.inf, "PlantPressures.WheelPressure1 is -inf outside its range 0..10.23 MPa"),
-        (10.24, "PlantPressures.WheelPressure1 = 10.24 MPa is outside its range 0..10.23 MPa"),
-        (-0.01, "PlantPressures.WheelPressure1 = -0.01 MPa is outside its range 0..10.23 MPa"),
+        (math.nan, "PlantPressures.WheelPressure1 is NaN outside its range -0.1..10.13 MPa"),
+        (math.inf, "PlantPressures.WheelPressure1 is inf outside its range -0.1..10.13 MPa"),
+        (-math.inf, "PlantPressures.WheelPressure1 is -inf outside its range -0.1..10.13 MPa"),
+        (10.14, "PlantPressures.WheelPressure1 = 10.14 MPa is outside its range -0.1..10.13 MPa"),
+        (-0.11, "PlantPressures.WheelPressure1 = -0.11 MPa is outside its range -0.1..10.13 MPa"),
     ],
 )
 def test_bad_values_raise(value: float, expected: str) -> None:

@@ -27,8 +27,9 @@ MESSAGES = {
 
 # (message, signal, start, length, scale, offset, minimum, maximum): the layout the specification fixes.
 LAYOUT = [
-    ("PlantPressures", "MasterPressure", 0, 12, 0.0025, 0, 0, 10.2375),
-    *[("PlantPressures", f"WheelPressure{i + 1}", 12 + 10 * i, 10, 0.01, 0, 0, 10.23) for i in range(4)],
+    # pressures read down to -0.1 MPa, so that a sensor offset below zero shows at standstill (ecu.zero)
+    ("PlantPressures", "MasterPressure", 0, 12, 0.0025, -0.1, -0.1, 10.1375),
+    *[("PlantPressures", f"WheelPressure{i + 1}", 12 + 10 * i, 10, 0.01, -0.1, -0.1, 10.13) for i in range(4)],
     *[
         row
         for msg, a, b in (("PlantStatusA", 1, 2), ("PlantStatusB", 3, 4))
@@ -56,8 +57,8 @@ LAYOUT = [
             (msg, f"PwmDuty{b}", 39, 7, 1, 0, 0, 100),
         )
     ],
-    ("EcuStatusA", "ActiveController", 0, 4, 1, 0, 0, 5),
-    ("EcuStatusA", "EcuFaults", 4, 8, 1, 0, 0, 31),
+    ("EcuStatusA", "ActiveController", 0, 4, 1, 0, 0, 6),
+    ("EcuStatusA", "EcuFaults", 4, 8, 1, 0, 0, 63),
     ("EcuStatusA", "PressureRef1", 12, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusA", "PressureRef2", 24, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusA", "EcuState", 36, 3, 1, 0, 0, 2),
@@ -144,7 +145,11 @@ def test_value_tables(db: Database) -> None:
         "smc",
         "smc-lpd",
         "smc-lpd-printed",
+        "smc-lpd-adaptive",
     ]
+    from ecu import controller_names
+
+    assert set(controller_names()) <= {str(v) for v in ctrl.choices.values()}  # every law can say it is active
 
 
 def test_no_duplicate_ids_or_names(db: Database) -> None:

@@ -95,7 +95,7 @@ def test_an_fd_run_in_lockstep_across_processes_is_the_in_process_one(tmp_path: 
     summary = json.loads((b / "summary.json").read_text())
     assert summary["bus"]["fd"] is True and summary["status"] == "ok"
     lines = (a / "candump.log").read_text().splitlines()
-    assert sum(" 100##" in ln for ln in lines) == 1500
+    assert sum(" 100##" in ln for ln in lines) == 1800  # the tracking scenario's 0.3 s standstill, then 1.5 s
     rmse = summary["controllers"]["smc-lpd"]["rmse_MPa"]
     print(f"FD variant, smc-lpd, 1.5 s lockstep: RMSE {rmse}")
 

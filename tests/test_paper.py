@@ -50,15 +50,18 @@ def test_fig16_current_rises_with_temperature(paper_dir: Path) -> None:
 
 def _table2(paper_dir: Path) -> dict[str, dict]:
     rows = _load(paper_dir, "table2")["rows"]
-    assert [r["method"] for r in rows] == ["pwm", "ol-lpd", "smc", "smc-lpd"]
+    assert [r["method"] for r in rows] == ["pwm", "ol-lpd", "smc", "smc-lpd", "smc-lpd-adaptive"]
     for r in rows:
         assert len(r["rmse_MPa_by_channel"]) == 3
     return {r["method"]: r for r in rows}
 
 
+PAPER_METHODS = ("pwm", "ol-lpd", "smc", "smc-lpd")
+
+
 def test_table2_smc_lpd_is_best(paper_dir: Path) -> None:
     t = _table2(paper_dir)
-    best = min(t.values(), key=lambda r: r["rmse_MPa"])
+    best = min((t[m] for m in PAPER_METHODS), key=lambda r: r["rmse_MPa"])
     assert best["method"] == "smc-lpd"
     assert t["smc-lpd"]["improvement_vs_pwm"] > 0.0
     # the open-loop table from valve 1 leaves valves 2 and 3 far off (Fig 15 a)
@@ -73,7 +76,31 @@ def test_table2_through_can(paper_dir: Path) -> None:
         assert r["rmse_MPa_can"] > 0 and r["rmse_true_MPa_can"] > 0
     s = t["smc-lpd"]
     assert s["rmse_MPa_can_fd"] < s["rmse_MPa_can"]  # the 10 kPa wheel step of the classic frame costs
-    assert min(t.values(), key=lambda r: r["rmse_MPa_can"])["method"] == "smc-lpd"  # still the best through CAN
+    for key in ("rmse_MPa_can", "rmse_MPa_can_fd", "rmse_true_MPa_can_fd"):  # still the best of the paper's four
+        assert min((t[m] for m in PAPER_METHODS), key=lambda r: r[key])["method"] == "smc-lpd", key
+
+
+def test_table2_through_can_fd_meets_the_paper(paper_dir: Path) -> None:
+    # issue 12: through the CAN nodes (FD frames at the sensors' resolution, zeros learnt at the standstill)
+    # smc-lpd is within the paper's 5.866e-3 MPa on what the ECU measured, on the frames and in true pressure
+    s = _table2(paper_dir)["smc-lpd"]
+    for key in ("rmse_MPa_can_fd", "rmse_MPa_frames_can_fd", "rmse_true_MPa_can_fd"):
+        assert s[key] <= 5.866e-3, (key, s[key])
+
+
+def test_table2_adaptive_row(paper_dir: Path) -> None:
+    from ecu.calibration import nominal_table
+    from plant.params import valve_preset
+
+    t = _table2(paper_dir)
+    a = t["smc-lpd-adaptive"]
+    assert a["paper_rmse_MPa"] is None
+    assert a["rmse_true_MPa_can_fd"] <= 5e-3  # issue 12's bound (its goal is 4e-3)
+    assert a["rmse_true_MPa_can_fd"] < t["smc-lpd"]["rmse_true_MPa_can_fd"]
+    lines = a["identified_lines_can_fd"]
+    for ch, valve in ((1, "valve2"), (2, "valve3")):
+        want = nominal_table(valve_preset(valve)).slope_mA_per_MPa
+        assert abs(lines[ch]["slope_mA_per_MPa"] - want) <= 0.05 * want
 
 
 def test_table2_smc_lpd_rmse_target(paper_dir: Path) -> None:

@@ -32,7 +32,7 @@ def _run(tmp_path: Path, dbc: str, truthful: bool) -> tuple[dict, dict]:
         writer = can.CanutilsLogWriter(str(log), channel="vcan0")
         rec = RecorderNode(rbus, writer)
         sched = Schedule.from_codec(codec)
-        simulate(sched, sched.ticks(3.0), ecu=lambda j, t: ecu.step(t), plant=lambda k, t: plant.step(t),
+        simulate(sched, sched.ticks(sc.node_time()), ecu=lambda j, t: ecu.step(t), plant=lambda k, t: plant.step(t),
                  after=lambda k, t: rec.drain())
         writer.stop()
     plant.bus.shutdown()

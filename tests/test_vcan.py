@@ -184,10 +184,11 @@ def test_a_can_fd_run_over_vcan_is_the_in_process_fd_run(tmp_path: Path) -> None
     ours = (tmp_path / "vcan" / "candump.log").read_bytes()
     assert ours == (tmp_path / "inproc" / "candump.log").read_bytes()
     fd_lines = [ln for ln in witness.read_text().splitlines() if " 100##" in ln]
-    assert len(fd_lines) == 1000 and all(len(ln.split("##")[1]) == 1 + 24 for ln in fd_lines)  # flags + 12 bytes
+    # 1.3 s of node time: the tracking scenario's 0.3 s standstill, then 1 s
+    assert len(fd_lines) == 1300 and all(len(ln.split("##")[1]) == 1 + 24 for ln in fd_lines)  # flags + 12 bytes
     assert frames(witness, drop=sync.SYNC_IDS) == frames(tmp_path / "vcan" / "candump.log")
     log = load_log(tmp_path / "vcan" / "candump.log", "fd")
-    assert len(log.messages("PlantPressures")) == 1000 and len(log.crc_failures) == 0
+    assert len(log.messages("PlantPressures")) == 1300 and len(log.crc_failures) == 0
 
 
 def test_can_utils_witness_of_a_lockstep_run_agrees_frame_for_frame(tmp_path: Path) -> None:
@@ -203,13 +204,15 @@ def test_can_utils_witness_of_a_lockstep_run_agrees_frame_for_frame(tmp_path: Pa
     assert len(ours) > 2000
     assert theirs == ours  # same frames, same payloads, same order
     ticks = Counter(fid for fid, _ in frames(witness) if fid in sync.SYNC_IDS)
-    assert ticks[sync.TICK_ID] >= 1500 and ticks[sync.STEP_ID] == 150 and ticks[sync.RECORDED_ID] >= 150
+    # 1.8 s of node time: the 0.3 s standstill, then 1.5 s
+    assert ticks[sync.TICK_ID] >= 1800 and ticks[sync.STEP_ID] == 180 and ticks[sync.RECORDED_ID] >= 180
     # the project's assertions on can-utils' own log
     log = load_log(witness)
     assert_no_unknown_ids(log, allow=sync.SYNC_IDS)
     assert_no_error_frames(log)
     assert len(log.crc_failures) == 0 and len(log.undecodable) == 0
-    assert_signal_in_band(log, "MasterPressure", 0.0, 12.0)  # MPa, as the DBC has it
+    # MPa, as the DBC has it; at the standstill a sensor's negative offset reads a little below zero
+    assert_signal_in_band(log, "MasterPressure", -0.05, 12.0)
 
 
 def test_can_utils_witness_of_a_realtime_run_sees_what_the_recorder_wrote(tmp_path: Path) -> None:
@@ -346,11 +349,11 @@ def test_payload_bits_flipped_by_the_kernel_gateway_fail_the_crc_one_for_one(tmp
     assert "never received a valid PlantPressures" in str(reports["ecu_stderr"])
     flipped = handled(cangw("-L"), "XOR:D")
     ecu = reports["ecu"]
-    assert flipped == 1000  # every PlantPressures frame of the run, one per plant tick
+    assert flipped == 1300  # every PlantPressures frame of the run (0.3 s standstill + 1 s), one per plant tick
     # the ECU's last step (tick (steps - 1) * 10) holds the frames of the ticks before it; the last ten
     # frames of the run come after the ECU's last look, as in the in-process lockstep
     seen = (int(ecu["steps"]) - 1) * 10  # type: ignore[call-overload]
-    assert seen == 990
+    assert seen == 1290
     assert ecu["node"]["rx_crc_errors"] == seen  # type: ignore[index]
     counts = ecu["e2e"]  # type: ignore[index]
     assert counts["PlantPressures"]["counts"]["ERROR"] == seen

@@ -26,6 +26,8 @@ MA = 1.0e-3
 #: Table 2 of the paper, RMSE [MPa]
 PAPER_TABLE2 = {"pwm": 5.292e-2, "ol-lpd": 1.218e-2, "smc": 1.526e-2, "smc-lpd": 5.866e-3}
 TABLE2_METHODS = ("pwm", "ol-lpd", "smc", "smc-lpd")
+#: Table 2's rows: the paper's four methods and this project's self-calibrating law (no paper figure)
+TABLE2_ROWS = (*TABLE2_METHODS, "smc-lpd-adaptive")
 SWEEP_CURRENTS = [0.10 + 0.02 * k for k in range(11)]  # 100..300 mA
 
 
@@ -237,7 +239,7 @@ def fig16(ctx: Context, plt: Any, out: Path) -> dict[str, Any]:
 
 
 def table2(ctx: Context, plt: Any, out: Path) -> dict[str, Any]:
-    runs = {m: ctx.tracking(m) for m in TABLE2_METHODS}
+    runs = {m: ctx.tracking(m) for m in TABLE2_ROWS}
     pwm = runs["pwm"].rmse()
     rows: list[dict[str, Any]] = []
     from hil.run.lockstep import can_tracking
@@ -249,11 +251,17 @@ def table2(ctx: Context, plt: Any, out: Path) -> dict[str, Any]:
         fd = can_tracking(sc, m, table=ctx.table, dbc="fd")
         rows.append({"method": m, "rmse_MPa": r.rmse() / MPA,
                      "rmse_MPa_by_channel": [v / MPA for v in r.rmse_by_channel()],
-                     "improvement_vs_pwm": 1.0 - r.rmse() / pwm, "paper_rmse_MPa": PAPER_TABLE2[m],
+                     "improvement_vs_pwm": 1.0 - r.rmse() / pwm, "paper_rmse_MPa": PAPER_TABLE2.get(m),
                      "rmse_MPa_1kHz": r.rmse(rate="tick") / MPA,
                      "rmse_true_MPa": r.rmse(measured=False) / MPA,
                      "rmse_MPa_can": can["rmse_MPa_can"], "rmse_true_MPa_can": can["rmse_true_MPa_can"],
-                     "rmse_MPa_can_fd": fd["rmse_MPa_can"], "rmse_true_MPa_can_fd": fd["rmse_true_MPa_can"]})
+                     "rmse_MPa_frames_can": can["rmse_MPa_frames"],
+                     "rmse_MPa_can_fd": fd["rmse_MPa_can"], "rmse_true_MPa_can_fd": fd["rmse_true_MPa_can"],
+                     "rmse_MPa_frames_can_fd": fd["rmse_MPa_frames"],
+                     **({"identified_lines_can_fd": [
+                         {"slope_mA_per_MPa": c["id_slope_mA_MPa"], "offset_mA": c["id_offset_mA"],
+                          "samples": int(c["id_samples"])} for c in fd["components"]]}
+                        if m == "smc-lpd-adaptive" else {})})
     printed = ctx.tracking("smc-lpd-printed")
     extra = [{"method": "smc-lpd-printed", "rmse_MPa": printed.rmse() / MPA,
               "rmse_MPa_by_channel": [v / MPA for v in printed.rmse_by_channel()],
@@ -261,7 +269,7 @@ def table2(ctx: Context, plt: Any, out: Path) -> dict[str, Any]:
     fig, ax = plt.subplots(figsize=(6, 4))
     x = np.arange(len(rows))
     ax.bar(x - 0.2, [r["rmse_MPa"] * 1e3 for r in rows], 0.4, label="this project")
-    ax.bar(x + 0.2, [r["paper_rmse_MPa"] * 1e3 for r in rows], 0.4, label="paper")
+    ax.bar(x + 0.2, [(r["paper_rmse_MPa"] or 0.0) * 1e3 for r in rows], 0.4, label="paper (none for the adaptive law)")
     ax.set_xticks(x, [r["method"] for r in rows])
     ax.set_ylabel("RMSE [kPa]")
     ax.legend()
@@ -349,20 +357,28 @@ def summary_line(data: dict[str, Any]) -> str:
 
 
 def table2_text(data: dict[str, Any]) -> str:
-    lines = [f"{'method':<16}{'RMSE [MPa]':>12}{'vs PWM':>9}{'paper':>12}{'paper vs PWM':>14}   by channel"]
+    lines = [f"{'method':<18}{'RMSE [MPa]':>10}{'vs PWM':>9}{'paper':>12}{'paper vs PWM':>14}   by channel"]
     ppwm = PAPER_TABLE2["pwm"]
     for r in data["rows"]:
         p = r["paper_rmse_MPa"]
-        lines.append(f"{r['method']:<16}{r['rmse_MPa']:>12.3e}{r['improvement_vs_pwm'] * 100:>8.1f}%{p:>12.3e}"
-                     f"{(1 - p / ppwm) * 100:>13.1f}%   " + ", ".join(f"{v:.4f}" for v in r["rmse_MPa_by_channel"]))
+        paper = f"{p:>12.3e}{(1 - p / ppwm) * 100:>13.1f}%" if p is not None else f"{'-':>12}{'-':>14}"
+        lines.append(f"{r['method']:<18}{r['rmse_MPa']:>10.3e}{r['improvement_vs_pwm'] * 100:>8.1f}%{paper}   "
+                     + ", ".join(f"{v:.4f}" for v in r["rmse_MPa_by_channel"]))
     for r in data.get("variants", []):
-        lines.append(f"{r['method']:<16}{r['rmse_MPa']:>12.3e}{r['improvement_vs_pwm'] * 100:>8.1f}%{'':>12}{'':>14}"
+        lines.append(f"{r['method']:<18}{r['rmse_MPa']:>10.3e}{r['improvement_vs_pwm'] * 100:>8.1f}%{'':>12}{'':>14}"
                      "   " + ", ".join(f"{v:.4f}" for v in r["rmse_MPa_by_channel"]))
-    lines.append("through the CAN nodes (lockstep; on CAN / true pressure) [MPa]:")
-    lines.append(f"{'method':<16}{'no CAN true':>12}{'classic':>11}{'true':>11}{'CAN FD':>11}{'true':>11}")
+    lines.append("through the CAN nodes (lockstep, sensor zeros learnt at the standstill; the ECU's measurement / "
+                 "the frames alone / true pressure) [MPa]:")
+    lines.append(f"{'method':<18}{'no CAN true':>12}{'classic':>11}{'frames':>11}{'true':>11}{'CAN FD':>11}"
+                 f"{'frames':>11}{'true':>11}")
     for r in data["rows"]:
-        lines.append(f"{r['method']:<16}{r['rmse_true_MPa']:>12.3e}{r['rmse_MPa_can']:>11.3e}"
-                     f"{r['rmse_true_MPa_can']:>11.3e}{r['rmse_MPa_can_fd']:>11.3e}{r['rmse_true_MPa_can_fd']:>11.3e}")
+        lines.append(f"{r['method']:<18}{r['rmse_true_MPa']:>12.3e}{r['rmse_MPa_can']:>11.3e}"
+                     f"{r['rmse_MPa_frames_can']:>11.3e}{r['rmse_true_MPa_can']:>11.3e}{r['rmse_MPa_can_fd']:>11.3e}"
+                     f"{r['rmse_MPa_frames_can_fd']:>11.3e}{r['rmse_true_MPa_can_fd']:>11.3e}")
+    for r in data["rows"]:
+        for ch, line in enumerate(r.get("identified_lines_can_fd", [])):
+            lines.append(f"{r['method']} channel {ch + 1}: identified {line['slope_mA_per_MPa']:.2f} mA/MPa + "
+                         f"{line['offset_mA']:.2f} mA from {line['samples']} samples (CAN FD run)")
     return "\n".join(lines)
 
 

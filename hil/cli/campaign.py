@@ -13,7 +13,8 @@ from hil.analysis.campaign import effective_jobs, run_campaign
 def add_subparser(subparsers: Any) -> None:
     p = subparsers.add_parser("campaign", help="Monte Carlo tolerance campaign on the vectorised plant")
     p.add_argument("--valves", type=int, default=1000, help="number of valves to draw (default 1000)")
-    p.add_argument("--controllers", default="pwm,ol-lpd,smc,smc-lpd", help="comma-separated controllers")
+    p.add_argument("--controllers", default="pwm,ol-lpd,smc,smc-lpd,smc-lpd-adaptive",
+                   help="comma-separated controllers")
     p.add_argument("--seed", type=int, default=0, help="seed of the drawn valves and the sensor noise (default 0)")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds per valve (default 6)")
     p.add_argument("--out", default="out/campaign", help="output folder (default out/campaign)")

@@ -206,7 +206,7 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                 node = PlantNode(nbus, codec, sc, start_tick=0)
                 print(f"rig (lockstep): scenario {sc.name!r}, {duration:g} s simulated; waits for `hil ecu "
                       f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
-                plant_lockstep(link, lambda k, t: node.step(t), sched.ticks(duration), sched.every,
+                plant_lockstep(link, lambda k, t: node.step(t), sched.ticks(sc.node_time(duration)), sched.every,
                                wait_recorder=args.wait_recorder)
                 count = {"ticks": node.ticks}
             else:

@@ -26,7 +26,9 @@ Safe states:
   channel, enters state safe and raises EcuFaults bit 0 (timeout) or 1 (invalid); a wheel pressure that
   fails plausibility turns its own channel off and raises bit 2. It resumes, controllers reset, as soon as
   valid data return through the state machine. The ECU checks once per period, so with two periods the 0 mA
-  command is on the bus at most three periods (30 ms) after the first missing sample.
+  command is on the bus at most three periods (30 ms) after the first missing sample. A sensor whose zero,
+  learnt at standstill (:mod:`ecu.zero`), is out of bounds holds its channel off (every channel for the master
+  sensor) and raises bit 5.
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ FAULT_SENSOR_INVALID = 2
 FAULT_IMPLAUSIBLE = 4
 FAULT_COMMAND_LIMITED = 8
 FAULT_DEMAND_LOST = 16
+FAULT_SENSOR_ZERO = 32  #: a sensor's zero learnt at standstill was out of bounds (ecu.zero); its channel is off
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
 
 

@@ -4,13 +4,15 @@ channel every 10 ms and sends ValveCommandA/B and EcuStatusA/B (frames and safe 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import can
 
 from core.units import MPA
-from ecu import ECU_PERIOD, SAFE_COMMAND, Command, make_controller
+from ecu import ECU_PERIOD, SAFE_COMMAND, Command, controller_input_window, make_controller
 from ecu.calibration import CalibrationTable, nominal
+from ecu.zero import LEARNT, ZeroLearner
 from hil.errors import ConfigError
 from hil.nodes.base import (
     FAULT_COMMAND_LIMITED,
@@ -18,6 +20,7 @@ from hil.nodes.base import (
     FAULT_IMPLAUSIBLE,
     FAULT_SENSOR_INVALID,
     FAULT_SENSOR_TIMEOUT,
+    FAULT_SENSOR_ZERO,
     STATE_INIT,
     STATE_RUN,
     STATE_SAFE,
@@ -46,8 +49,24 @@ class EcuNode(Node):
     ``PressureRefN``. Until usable PlantPressures *and* a usable demand have arrived the ECU is in state init
     and sends safe (off) commands.
     A demand that stops or turns invalid is handled as lost sensors are (safe state, EcuFaults bit 4, resume
-    when it is valid again). ``tables``: one calibration table for every channel, or one per channel (from
-    ``hil calibrate``); without one the packaged nominal table is used and :attr:`table_source` says so.
+    when it is valid again).
+
+    Sensor zeros: while the rig holds its standstill (RigState wait, every demand zero) the ECU stays in
+    init, valves off, and learns each pressure sensor's zero over ``zero_window_s`` of PlantPressures
+    (:class:`ecu.zero.ZeroLearner`); every reading it uses afterwards has its sensor's zero removed. A zero out
+    of bounds is refused: that sensor's channel (every channel, for the master sensor) stays off and EcuFaults
+    bit 5 is raised. A standstill that ends before the window is full leaves the zeros at 0 (reported as
+    ``not learnt``); ``zero_window_s`` 0 turns learning off.
+
+    The laws' pressures: a straight line fitted to the newest ``fit_frames`` readings, evaluated at the newest
+    frame's time. A period brings ten frames and the law runs once; the fit averages the sensor noise down (to
+    about 0.6 of one reading's) without the lag a mean would add on a ramp. The default is the law's own
+    ``input_window_s`` (one period for smc-lpd and smc-lpd-adaptive, none for the others) when the frames
+    carry the sensors' resolution (CAN FD DBC), else the newest reading alone (``fit_frames`` 1). :attr:`pw`
+    stays the newest reading (less its zero): what the ECU measured, for the run's metrics.
+
+    ``tables``: one calibration table for every channel, or one per channel (from ``hil calibrate``); without
+    one the packaged nominal table is used and :attr:`table_source` says so.
     """
 
     ROLE = "ecu"
@@ -67,6 +86,8 @@ class EcuNode(Node):
         epoch: float = 0.0,
         e2e_config: E2EConfig | None = None,
         limits: plausibility.Limits = plausibility.DEFAULT_LIMITS,
+        zero_window_s: float = 0.2,
+        fit_frames: int | None = None,
     ) -> None:
         n = int(channels)
         if not 1 <= n <= 4:
@@ -115,10 +136,24 @@ class EcuNode(Node):
         self.controller_raw = labels.get(controller, 0)
         self.sensor_timeout_periods = sensor_timeout_periods
         self.resume_periods = resume_periods
+        if not (math.isfinite(zero_window_s) and 0.0 <= zero_window_s <= 10.0):
+            raise ConfigError(f"zero_window_s {zero_window_s}: give 0 (no zero learning) to 10 seconds")
+        pp_period = self.cycle_of("PlantPressures")
+        #: each pressure sensor's zero (index 0 master, 1.. wheels), learnt at the rig's standstill
+        self.zero = ZeroLearner(1 + n, int(round(zero_window_s / pp_period)))
+        self._zero_bad = [False] * n  # channels held off because a sensor zero was refused
+        if fit_frames is None:
+            fit_frames = self._default_fit_frames(codec, controller, pp_period)
+        if not 1 <= int(fit_frames) <= 50:
+            raise ConfigError(f"fit_frames {fit_frames}: give 1 (the newest reading) to 50 frames")
+        self.fit_frames = int(fit_frames)
+        # the newest readings (bus time, [pm, pw1..]) the laws' pressures are fitted to
+        self._recent: deque[tuple[float, list[float]]] = deque(maxlen=self.fit_frames)
         self._pp = self.receiver("PlantPressures")
         self._dem_rx = self.receiver("BrakePressureDemand")
         self.pm = 0.0
-        self.pw = [0.0] * 4
+        self.pw = [0.0] * 4  #: wheel pressures as the laws use them: decoded, less the learnt zero [Pa]
+        self.pw_frame = [0.0] * 4  #: wheel pressures as decoded from the frame [Pa]
         self.temperature = 20.0
         self._fresh = False
         self._empty_periods = 0
@@ -145,17 +180,24 @@ class EcuNode(Node):
 
     def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
         if name == "PlantPressures":
-            pm = v["MasterPressure"]
+            zero = self.zero
+            if zero.active and self._standstill():
+                zero.feed([v["MasterPressure"], *(v[f"WheelPressure{ch + 1}"] for ch in range(self.n))])
+                if zero.state == LEARNT:
+                    self._zero_learnt(t_s)
+            pm = zero.correct(0, v["MasterPressure"])
             problem = plausibility.master_problem(pm, self.limits)
             if problem is not None:
                 self.event(t_s, "IMPLAUSIBLE", name, problem)
                 return False
             any_ok = False
             for ch in range(self.n):
-                pw = v[f"WheelPressure{ch + 1}"]
+                raw = v[f"WheelPressure{ch + 1}"]
+                pw = zero.correct(ch + 1, raw)
                 problem = plausibility.pressure_problem(pm, pw, self.limits)
                 if problem is None:
                     self.pw[ch] = pw
+                    self.pw_frame[ch] = raw
                     any_ok = True
                 else:
                     if not self._ch_bad_now[ch]:
@@ -164,6 +206,8 @@ class EcuNode(Node):
                     self.stats["implausible_values"] += 1
             self.pm = pm
             self._fresh = True
+            if self.fit_frames > 1:
+                self._recent.append((self.rx_timestamp, [pm, *self.pw[: self.n]]))
             return any_ok
         if name in ("BrakePressureDemand", "BrakePressureDemandNext"):
             prefix = "PressureDemand" if name == "BrakePressureDemand" else "PressureDemandNext"
@@ -201,6 +245,27 @@ class EcuNode(Node):
                 self.plant_flags[key] = flag
         return True
 
+    def _standstill(self) -> bool:
+        """The rig holds its standstill: the newest demand frame says wait, with every demand zero, and the ECU
+        has not begun to control (its valves are off)."""
+        return (self.state == STATE_INIT and self._demand_seen and self.rig_state == 0
+                and not any(self.demand[: self.n]))
+
+    def _zero_learnt(self, t_s: float) -> None:
+        z = self.zero
+        offs = ", ".join(f"{name} {o / 1e3:+.2f} kPa" for name, o in
+                         zip(["master", *(f"wheel {ch + 1}" for ch in range(self.n))], z.offsets))
+        self.event(t_s, "ZERO_LEARNT", "ecu", f"{z.samples} samples at standstill: {offs}")
+        for j, bad in enumerate(z.refused):
+            if not bad:
+                continue
+            channels = range(self.n) if j == 0 else [j - 1]
+            for ch in channels:
+                self._zero_bad[ch] = True
+            which = "master sensor (every channel)" if j == 0 else f"wheel sensor {j}"
+            self.event(t_s, "ZERO_REFUSED", which,
+                       f"zero out of +-{z.limit / 1e6:g} MPa: sensor faulty, channel held off")
+
     def step(self, t_s: float) -> None:
         """One control period at ``t_s`` seconds of this node's time (only events and timeouts use it)."""
         self.t = t_s
@@ -213,8 +278,11 @@ class EcuNode(Node):
         self._demand_empty_periods = 0 if self._demand_fresh else self._demand_empty_periods + 1
         faults = 0
         demand_ok = self._dem_rx.state is SmState.VALID and self._demand_seen
+        if self.zero.active and self._demand_seen and not self._standstill():
+            self.zero.stop("the rig's standstill ended")
+            self.event(t_s, "ZERO_NOT_LEARNT", "ecu", self.zero.why)
         if self.state == STATE_INIT and self._fresh and self._pp.state is SmState.VALID and demand_ok \
-                and self._demand_fresh:
+                and self._demand_fresh and not self.zero.active:
             self.state = STATE_RUN
         if self.state != STATE_INIT:
             if self._empty_periods >= self.sensor_timeout_periods:
@@ -256,12 +324,13 @@ class EcuNode(Node):
             rates = [(self.demand_next[ch] - self.demand[ch]) / self.demand_period for ch in range(self.n)]
         else:
             self.refs = [clamp(self.demand[ch], 0.0, self._ref_max) for ch in range(self.n)]
+        pm_law, pw_law = self._law_pressures()
         commands: list[Command] = []
         for ch in range(self.n):
             cmd = SAFE_COMMAND
-            if self.state == STATE_RUN and not self._ch_off[ch]:
+            if self.state == STATE_RUN and not self._ch_off[ch] and not self._zero_bad[ch]:
                 try:
-                    meas = plausibility.measurement(self.pm, self.pw[ch], self.refs[ch], self.temperature,
+                    meas = plausibility.measurement(pm_law, pw_law[ch], self.refs[ch], self.temperature,
                                                     self.limits, pw_ref_rate=rates[ch])
                 except plausibility.PlausibilityError as err:
                     self.event(t_s, "IMPLAUSIBLE", f"channel {ch + 1}", str(err))
@@ -272,12 +341,53 @@ class EcuNode(Node):
             commands.append(cmd)
         if any(self._ch_off) and self.state == STATE_RUN:
             faults |= FAULT_IMPLAUSIBLE
+        if any(self._zero_bad):
+            faults |= FAULT_SENSOR_ZERO
         self.commands = commands
         self.faults = faults
         self._send_frames(t_s)
         self.faults_seen |= self.faults
         self.send_soak(t_s)
         self.steps += 1
+
+    #: the fit averages sensor noise; frames coarser than this carry their own rounding instead [MPa]
+    FIT_MAX_STEP_MPA = 0.001
+
+    @classmethod
+    def _default_fit_frames(cls, codec: Codec, controller: str, pp_period: float) -> int:
+        """The law's input window in frames, when the frames carry the sensors' resolution; else 1.
+
+        Measured (tracking, lockstep, smc-lpd, seed 0, true pressure): CAN FD (0.25 kPa) 5.77e-3 newest
+        reading, 4.90e-3 fitted; classic (10 kPa wheel step) 7.06e-3 newest, 7.73e-3 fitted: a line through
+        a staircase of 10-kPa steps only spreads the rounding.
+        """
+        window = controller_input_window(controller)
+        step = codec.database.get_message_by_name("PlantPressures").get_signal_by_name("WheelPressure1").scale
+        if window <= 0.0 or step > cls.FIT_MAX_STEP_MPA:
+            return 1
+        return max(1, int(round(window / pp_period)))
+
+    def _law_pressures(self) -> tuple[float, list[float]]:
+        """The pressures the laws get [Pa]: the newest readings, or with ``fit_frames`` > 1 a straight line
+        fitted to the newest ``fit_frames`` readings, evaluated at the newest one's time (the sensor noise
+        averaged down, no lag on a ramp)."""
+        r = self._recent
+        if self.fit_frames <= 1 or len(r) < 3:
+            return self.pm, list(self.pw[: self.n])
+        t0 = r[-1][0]
+        ts = [t - t0 for t, _ in r]
+        m = len(ts)
+        tm = sum(ts) / m
+        sxx = sum((t - tm) ** 2 for t in ts)
+        if not sxx > 0.0:
+            return self.pm, list(self.pw[: self.n])
+        out = []
+        for j in range(1 + self.n):
+            ys = [v[j] for _, v in r]
+            ym = sum(ys) / m
+            b = sum((t - tm) * (y - ym) for t, y in zip(ts, ys)) / sxx
+            out.append(ym + b * (0.0 - tm))
+        return out[0], out[1:]
 
     def _look_ahead_fraction(self, t_s: float) -> float:
         """How far from PressureDemand towards PressureDemandNext this period's reference lies (0..1).
@@ -331,7 +441,7 @@ class EcuNode(Node):
         refs = self.refs
         status: dict[str, float] = {
             "ActiveController": self.controller_raw,
-            "EcuFaults": self.faults & 0x1F,
+            "EcuFaults": self.faults & 0x3F,
             "EcuState": self.state,
             "PressureRef1": refs[0],
         }
@@ -348,6 +458,6 @@ class EcuNode(Node):
         return {"state": self.state, "faults": self.faults, "faults_seen": self.faults_seen,
                 "demand_safe_entries": self.stats["demand_safe_entries"], "table": self.table_source,
                 "safe_entries": self.stats["safe_entries"], "resumptions": self.stats["resumptions"],
-                "sensor_timeout_periods": self.sensor_timeout_periods}
+                "sensor_timeout_periods": self.sensor_timeout_periods, "sensor_zero": self.zero.report()}
 
 

@@ -11,6 +11,10 @@ the bus: the first EcuStatusA its E2E receiver passes. Scenario time 0 is the fi
 ``duration`` counts scenario time from there, so plant and ECU started apart, in either order, run the same
 scenario. With ``start="now"`` scenario time 0 is the node's time 0: ``hil run`` uses it, since it hands both
 nodes one start instant itself.
+
+A scenario's standstill (``standstill_s``) comes before scenario time 0 in either mode: the rig stands, master
+pressure and demand at their first values and RigState wait, for that long after the node's time 0 (``now``)
+or after the ECU appeared (``ecu``), rounded up to whole demand slots. The ECU learns its sensors' zeros there.
 """
 
 from __future__ import annotations
@@ -87,6 +91,16 @@ class PlantNode(Node):
         self.n = n
         self.limits = dbc_limits(codec, limits)
         self.tick_s = self.plant.config.tick
+        # how far ahead BrakePressureDemandNext looks: one cycle of the demand frames (the DBC's)
+        self.demand_period = self.cycle_of("BrakePressureDemand")
+        self._demand_ticks = round(self.demand_period / self.tick_s)
+        #: the scenario's standstill in plant ticks, a whole number of demand slots
+        self.standstill_ticks = -(-int(round(sc.standstill_s / self.tick_s)) // self._demand_ticks) \
+            * self._demand_ticks
+        # scenario time 0 in plant ticks; None while the rig waits for the ECU
+        self.start_tick: int | None = self.standstill_ticks if start == "now" else None
+        if self.start_tick:
+            self.plant.master = sc.master.shifted(self.start_tick * self.tick_s)
         if start_tick > 0:
             # A restarted emulator: the hydraulics start at rest at the current instant (valves open, wheels at
             # the master pressure), so the master profile and the frames' time base go on where the run is.
@@ -94,20 +108,15 @@ class PlantNode(Node):
             pm0 = self.plant.master.value(start_tick * self.tick_s)
             for s in self.plant.states:
                 s.pw = pm0
-        # scenario time 0 in plant ticks; None while the rig waits for the ECU
-        self.start_tick: int | None = 0 if start == "now" else None
         if start == "ecu":
             self.plant.master = Profile.constant(sc.master.value(0.0))
         self.rig_state = RIG_WAIT if self.start_tick is None else RIG_RUN
         self.finished = False
         self._demand_names = [f"PressureDemand{ch}" for ch in range(1, 5)]
         self._next_names = [f"PressureDemandNext{ch}" for ch in range(1, 5)]
-        # how far ahead BrakePressureDemandNext looks: one cycle of the demand frames (the DBC's)
-        self.demand_period = self.cycle_of("BrakePressureDemand")
         # the frames' slots in plant ticks, from the DBC's cycle times: status and demand every 10 ms,
         # the ambient temperature every 100 ms (a slot's frames go out at its first tick run)
         self._slot_ticks = round(self.cycle_of("PlantStatusA") / self.tick_s)
-        self._demand_ticks = round(self.demand_period / self.tick_s)
         self._temp_ticks = round(self.cycle_of("AmbientTemperature") / self.tick_s)
         self.timeout_ticks = max(1, int(round(command_timeout_s / self.tick_s)))
         self.commands: list[ValveCommand] = [ValveCommand() for _ in range(self.n)]
@@ -141,7 +150,7 @@ class PlantNode(Node):
         # before the rig's own loop has settled: its first tens of milliseconds run late (first calls, page
         # faults), measured to bunch the first three demand frames of a rig started after the ECU.
         slot = self._demand_ticks
-        k = max(-(-self._now_tick // slot) * slot, int(round(START_SETTLE_S / self.tick_s)))
+        k = max(-(-self._now_tick // slot) * slot + self.standstill_ticks, int(round(START_SETTLE_S / self.tick_s)))
         if self.start_tick is None and k > self._now_tick:
             why += f" (clock starts at node time {k * self.tick_s:.3f} s, after the rig's start-up)"
         self.start_tick = k

@@ -105,7 +105,7 @@ def node_main(
             start = int(start_ns.value)
             node.epoch = time.time() - (time.perf_counter_ns() - start) * 1e-9
             inj.epoch = node.epoch
-            ticks = int(round(duration / period)) - k0
+            ticks = int(round(sc.node_time(duration) / period)) - k0  # the standstill first
             loop = PeriodicLoop(period, name=role)
             fbus = bus if isinstance(bus, FaultBus) else None
             offset = k0 * period

@@ -45,7 +45,7 @@ def run_lockstep(
     hub = SimHub()
     duration = sc.duration if duration is None else duration
     sched = Schedule.from_codec(codec)  # the periods of the DBC: PlantPressures' tick, ValveCommandA's period
-    ticks = sched.ticks(duration)
+    ticks = sched.ticks(sc.node_time(duration))  # the rig's standstill, then the scenario
     wall = time.perf_counter()
     log = out_dir / "candump.log"
     fpath = out_dir / "faults.jsonl"
@@ -132,7 +132,7 @@ def run_lockstep(
         "timing": {
             "mode": "lockstep",
             "wall_s": round(wall, 3),
-            "speedup": round(duration / wall, 1) if wall > 0 else None,
+            "speedup": round(sc.node_time(duration) / wall, 1) if wall > 0 else None,
             "plant": {"ticks": ticks_run["plant"], **last_p},
             "ecu": {"steps": ticks_run["ecu"], "state": ecu_safety.get("state"),
                     "faults": ecu_safety.get("faults"), **last_e},
@@ -148,14 +148,17 @@ def run_lockstep(
 def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[str, float] | None = None,
                  dbc: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     """The scenario through the CAN nodes in lockstep (in memory, no log), judged with the 100 Hz metric of
-    :meth:`hil.sim.lockstep.RunResult.rmse`: at every ECU step after the first, the wheel pressure the ECU
-    decoded from PlantPressures against the reference of that step (``rmse_MPa_can``), and the plant's true
-    wheel pressure of the tick before against the same reference (``rmse_true_MPa_can``); mean over channels.
+    :meth:`hil.sim.lockstep.RunResult.rmse`: at every ECU step of the running scenario after its first (the
+    rig's standstill before it is left out), the wheel pressure the ECU measured (decoded from PlantPressures,
+    less the sensor zero it learnt at the standstill) against the reference of that step (``rmse_MPa_can``),
+    the decoded frame alone (``rmse_MPa_frames``), and the plant's true wheel pressure of the tick before
+    against the same reference (``rmse_true_MPa_can``); means over channels.
     """
     import math
 
     from hil.bus.sim import SimHub
     from hil.nodes import EcuNode, PlantNode
+    from hil.nodes.rig import RIG_RUN
     from hil.wire.codec import Codec, load_database
 
     codec = Codec(load_database(dbc))
@@ -165,28 +168,42 @@ def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[
     ecu = EcuNode(hub.bus(), codec, sc.channels, controller, table=table, params=params)
     n = sc.channels
     sq_can = [0.0] * n
+    sq_frame = [0.0] * n
     sq_true = [0.0] * n
     count = [0]
+    running = [0]
 
     def ecu_step(j: int, t: float) -> None:
         true_pw = list(plant.outputs.pw)  # the plant's tick before this step (the kernel's order)
         ecu.step(t)
-        if j == 0:
+        if ecu.rig_state != RIG_RUN:
+            return
+        running[0] += 1
+        if running[0] == 1:
             return
         for ch in range(n):
             ref = ecu.refs[ch]
             sq_can[ch] += (ecu.pw[ch] - ref) ** 2
+            sq_frame[ch] += (ecu.pw_frame[ch] - ref) ** 2
             sq_true[ch] += (true_pw[ch] - ref) ** 2
         count[0] += 1
 
     try:
-        simulate(sched, sched.ticks(sc.duration), ecu=ecu_step, plant=lambda k, t: plant.step(t))
+        simulate(sched, sched.ticks(sc.node_time()), ecu=ecu_step, plant=lambda k, t: plant.step(t))
     finally:
         plant.bus.shutdown()
         ecu.bus.shutdown()
     m = max(1, count[0])
     can_by = [math.sqrt(v / m) / 1e6 for v in sq_can]
+    frame_by = [math.sqrt(v / m) / 1e6 for v in sq_frame]
     true_by = [math.sqrt(v / m) / 1e6 for v in sq_true]
     return {"rmse_MPa_can": sum(can_by) / n, "rmse_MPa_can_by_channel": can_by,
+            "rmse_MPa_frames": sum(frame_by) / n,
             "rmse_true_MPa_can": sum(true_by) / n, "rmse_true_MPa_can_by_channel": true_by, "steps": count[0],
-            "safe_entries": ecu.stats["safe_entries"]}
+            "safe_entries": ecu.stats["safe_entries"], "sensor_zero": ecu.zero.report(),
+            "components": _components(ecu)}
+
+
+def _components(ecu: Any) -> list[dict[str, float]]:
+    """Each channel's law components after the last step (the identification's state of an adaptive law)."""
+    return [dict(c.components) for c in ecu.ctrls]

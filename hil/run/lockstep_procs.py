@@ -45,7 +45,7 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
     try:
         codec = Codec(load_database(opts.dbc))
         sched = Schedule.from_codec(codec)
-        ticks = sched.ticks(duration)
+        ticks = sched.ticks(sc.node_time(duration))  # the standstill first
         kw = dict(bus_kw)
         if role == "recorder" and kw.get("interface") == "socketcan":
             kw["fd"] = True  # the recorder hears CAN FD frames whatever the DBC
@@ -199,7 +199,7 @@ def run_lockstep_processes(sc: Scenario, controller: str, out_dir: Path, spec: B
             "mode": "lockstep",
             "processes": True,
             "wall_s": round(wall, 3),
-            "speedup": round(duration / wall, 1) if wall > 0 else None,
+            "speedup": round(sc.node_time(duration) / wall, 1) if wall > 0 else None,
             "plant": {"ticks": results.get("plant", {}).get("ticks", 0),
                       **nodes["plant"].get("stats", {})},
             "ecu": {"steps": results.get("ecu", {}).get("steps", 0), "state": ecu_safety.get("state"),

@@ -10,6 +10,8 @@ files next to this module (``hil plant --list-scenarios``); a user's own is any 
 ``duration_s``   scenario time the rig runs [s], > 0
 ``temperature_C`` ambient temperature [degC], -40..125
 ``seed``         sensor-noise seed, integer >= 0
+``standstill_s`` seconds the rig stands still before scenario time 0, 0..60 (default 0): master and demand
+                 held at their first values, RigState wait; an ECU learns its sensors' zeros there
 ``valves``       one valve preset per channel, 1..4 of them (``plant.params.VALVE_PRESETS``)
 ``master_MPa``   master-cylinder pressure profile: ``[[t_s, p_MPa], [t_s, p_MPa, "smooth"], ...]``
 ``demand_MPa``   the pressure demand, the same form; one profile for every channel
@@ -46,6 +48,7 @@ _KEYS = {
     "duration_s": "seconds > 0",
     "temperature_C": f"degC in {T_MIN_C:g}..{T_MAX_C:g}",
     "seed": "an integer >= 0",
+    "standstill_s": "seconds in 0..60 the rig stands still (pressures zero) before scenario time 0",
     "valves": 'a list of 1..4 valve presets, e.g. ["valve1", "valve2"]',
     "master_MPa": 'a list of [t_s, p_MPa] or [t_s, p_MPa, "smooth"] points',
     "demand_MPa": 'a list of [t_s, p_MPa] or [t_s, p_MPa, "smooth"] points',
@@ -114,6 +117,9 @@ def from_mapping(data: dict[str, Any], name: str, where: str) -> Scenario:
     seed = data.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
         raise _fail(where, "seed", f"is {seed!r}")
+    standstill = _number(where, "standstill_s", data.get("standstill_s", 0.0))
+    if not 0.0 <= standstill <= 60.0:
+        raise _fail(where, "standstill_s", f"is {standstill}, outside 0..60")
     valves = data["valves"]
     if not isinstance(valves, list) or not 1 <= len(valves) <= MAX_CHANNELS:
         raise _fail(where, "valves", f"is {valves!r}")
@@ -134,6 +140,7 @@ def from_mapping(data: dict[str, Any], name: str, where: str) -> Scenario:
         temperature_C=temperature,
         seed=seed,
         description=description,
+        standstill_s=standstill,
         source=where,
     )
 

@@ -25,12 +25,19 @@ class Scenario:
     temperature_C: float = 20.0
     seed: int = 0
     description: str = ""
+    #: seconds the rig stands still before scenario time 0 (master and demand at their first values, RigState
+    #: wait): the ECU learns its sensors' zeros there, as a vehicle stands before the driver brakes
+    standstill_s: float = 0.0
     source: str = ""  #: the TOML file it came from ("" when built in Python)
 
     @property
     def reference(self) -> Profile:
         """The demand, under the name the offline experiments (no CAN) use for it."""
         return self.demand
+
+    def node_time(self, duration: float | None = None) -> float:
+        """Seconds a rig runs for ``duration`` (default: the scenario's) of scenario time: standstill first."""
+        return self.standstill_s + (self.duration if duration is None else duration)
 
     @property
     def channels(self) -> int:
