@@ -84,11 +84,12 @@ PARAM_MAX = 1.0e9  #: no gain, time or threshold of these laws is meaningful bey
 def _param_problem(name: str, v: float, default: float) -> str | None:
     """Why a law's parameter value cannot be used, or None. Every gain, time constant and threshold of the
     laws here is non-negative; ``lam`` (the sliding surface's lambda, eq 24, divided by in eq 27) is positive;
-    ``*_window`` parameters count ECU periods (whole numbers >= 1); only parameters whose default is infinite
-    (limits that are off) may be infinite."""
+    ``*_window`` parameters count ECU periods (whole numbers >= 1); only limits and thresholds (a default
+    that is infinite, or ``_thr_`` / ``_limit_`` in the name) may be +inf, which turns them off."""
     if math.isnan(v):
         return "must be a number"
-    if math.isinf(v) and not (math.isinf(default) and v > 0):
+    can_be_off = math.isinf(default) or "_thr_" in name or "_limit_" in name
+    if math.isinf(v) and not (can_be_off and v > 0):
         return f"must be finite (at most {PARAM_MAX:g})"
     if not math.isinf(v) and abs(v) > PARAM_MAX:
         return f"is beyond {PARAM_MAX:g}"

@@ -114,3 +114,11 @@ def test_table2_smc_lpd_rmse_target(paper_dir: Path) -> None:
                    "paper's; see docs/model.md, 'Where this falls short'")
 def test_table2_improvement_over_pwm_target(paper_dir: Path) -> None:
     assert _table2(paper_dir)["smc-lpd"]["improvement_vs_pwm"] >= 0.80
+
+
+def test_the_ablation_runs_and_every_step_it_lists_is_accepted(tmp_path: Path) -> None:
+    # its steps turn thresholds off with +inf; the laws' parameter check must take that
+    assert main(["paper", "ablation", "--out", str(tmp_path), "--no-progress"]) == 0
+    steps = _load(tmp_path, "ablation")["steps"]
+    assert steps[0]["controller"] == "smc-lpd-printed" and steps[-1]["params"] == {}
+    assert steps[-1]["rmse_MPa_mean"] < 0.1 * steps[0]["rmse_MPa_mean"]

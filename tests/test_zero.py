@@ -121,20 +121,7 @@ def test_a_standstill_too_short_leaves_the_zeros_unlearnt_and_the_ecu_runs() -> 
 def test_learnt_zeros_bring_the_true_pressure_closer_to_the_demand() -> None:
     sc = scenario("tracking")
     learnt = can_tracking(sc, "smc-lpd", dbc="fd")
-    from hil.nodes import ecu as ecu_mod
-
-    class NoLearning(ecu_mod.EcuNode):
-        def __init__(self, *a, **kw):
-            super().__init__(*a, **{**kw, "zero_window_s": 0.0})
-
-    orig = ecu_mod.EcuNode
-    import hil.nodes as nodes_mod
-
-    nodes_mod.EcuNode = NoLearning
-    try:
-        raw = can_tracking(sc, "smc-lpd", dbc="fd")
-    finally:
-        nodes_mod.EcuNode = orig
+    raw = can_tracking(sc, "smc-lpd", dbc="fd", ecu_options={"zero_window_s": 0.0})
     assert raw["sensor_zero"]["state"] == OFF and learnt["sensor_zero"]["state"] == LEARNT
     assert learnt["rmse_true_MPa_can"] < 0.9 * raw["rmse_true_MPa_can"], (learnt, raw)
 
@@ -148,3 +135,12 @@ def test_the_scenario_file_refuses_a_bad_standstill(tmp_path) -> None:
                  "standstill_s = -1\n")
     with pytest.raises(ConfigError, match="standstill_s.*outside 0..60"):
         load_scenario(p)
+
+
+@pytest.mark.parametrize("bad", ["-1", "nan", "11"])
+def test_a_bad_zero_window_on_the_command_line_is_one_clean_line(bad, capsys) -> None:
+    from hil.cli import main
+
+    assert main(["ecu", "--zero-window", bad, "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and "--zero-window" in err[-1] and "Traceback" not in "\n".join(err)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from typing import Any
@@ -52,6 +53,9 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc); checked before anything runs")
     p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     p.add_argument("--faults", metavar="FILE", help="fault schedule (TOML/YAML); the ECU side's faults apply")
+    p.add_argument("--zero-window", type=float, default=0.2, metavar="S",
+                   help="seconds of PlantPressures at the rig's standstill from which each sensor's zero is learnt "
+                        "(default 0.2; 0: no zero learning)")
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
     p.add_argument("--lockstep", action="store_true",
                    help="simulated time, paced by `hil plant --lockstep`'s sync frames; ends with the rig's run")
@@ -82,6 +86,9 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             raise ConfigError(f"--channels {args.channels}: the DBC carries 1..{MAX_CHANNELS}, e.g. --channels 3")
         params = gains_from_args(args, controllers)
         table, table_source = table_from_args(args, args.channels)
+        if not (math.isfinite(args.zero_window) and 0.0 <= args.zero_window <= 10.0):
+            raise ConfigError(f"--zero-window {args.zero_window}: give 0 (no zero learning) to 10 seconds, "
+                              "e.g. --zero-window 0.2")
     dbc = dbc_path(args)
     faults = node_fault_schedule(args, dbc, role, sc.channels if role == "plant" else None)
     spec = bus_spec(args, may_start_broker=False)
@@ -113,6 +120,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
                     f"{', starts when the ECU is on the bus' if args.start == 'ecu' else ''})")
         else:
             node = EcuNode(bus, codec, args.channels, controllers[0], table=table, table_source=table_source,
+                           zero_window_s=args.zero_window,
                            params=params)
             period = Schedule.from_codec(codec).ecu_period
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
@@ -214,7 +222,8 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
 
                 assert ecu is not None
                 controller, table, params = ecu
-                node = EcuNode(nbus, codec, args.channels, controller, table=table, params=params)
+                node = EcuNode(nbus, codec, args.channels, controller, table=table, params=params,
+                               zero_window_s=args.zero_window)
                 print(f"ecu (lockstep): {controller}, {args.channels} channel(s); waits for `hil plant "
                       f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
                 count = {"steps": ecu_lockstep(link, lambda j, t: node.step(t), sched.every)}

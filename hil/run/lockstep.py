@@ -146,13 +146,15 @@ def run_lockstep(
 
 
 def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[str, float] | None = None,
-                 dbc: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                 dbc: str | os.PathLike[str] | None = None, ecu_options: dict[str, Any] | None = None
+                 ) -> dict[str, Any]:
     """The scenario through the CAN nodes in lockstep (in memory, no log), judged with the 100 Hz metric of
     :meth:`hil.sim.lockstep.RunResult.rmse`: at every ECU step of the running scenario after its first (the
     rig's standstill before it is left out), the wheel pressure the ECU measured (decoded from PlantPressures,
     less the sensor zero it learnt at the standstill) against the reference of that step (``rmse_MPa_can``),
     the decoded frame alone (``rmse_MPa_frames``), and the plant's true wheel pressure of the tick before
-    against the same reference (``rmse_true_MPa_can``); means over channels.
+    against the same reference (``rmse_true_MPa_can``); means over channels. ``ecu_options`` go to the
+    :class:`~hil.nodes.ecu.EcuNode` (e.g. ``zero_window_s``, ``fit_frames``).
     """
     import math
 
@@ -165,7 +167,7 @@ def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[
     sched = Schedule.from_codec(codec)
     hub = SimHub()
     plant = PlantNode(hub.bus(), codec, sc)
-    ecu = EcuNode(hub.bus(), codec, sc.channels, controller, table=table, params=params)
+    ecu = EcuNode(hub.bus(), codec, sc.channels, controller, table=table, params=params, **(ecu_options or {}))
     n = sc.channels
     sq_can = [0.0] * n
     sq_frame = [0.0] * n
