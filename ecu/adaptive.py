@@ -60,7 +60,17 @@ class SmcLpdAdaptive(SmcLpd):
                               "must be below 1 (the slope stays within (1 -+ bound_frac) x the table's)")
 
     def reset(self) -> None:
+        """Forget the sliding surface and the sample window; keep the identified line (it is the valve's, not
+        the transient's: a sensor timeout or a lost demand must not throw it away). :meth:`forget_line`
+        goes back to the table."""
         super().reset()
+        self._hist: deque[tuple[float, float, float]] = deque(maxlen=int(self.params["id_window"]) + 1)
+        self._i_prev: float | None = None
+        if not hasattr(self, "_line"):
+            self.forget_line()
+
+    def forget_line(self) -> None:
+        """Start the identification again from the table's line."""
         slope, offset = self.table.slope, self.table.offset
         # dp [MPa] = a + b * i [A]: the table's line, inverted
         b = 1.0 / (slope * MPA)
@@ -68,8 +78,6 @@ class SmcLpdAdaptive(SmcLpd):
         p0 = self.params["p0"]
         # a start covariance in the regression's own scale: b is about 23 MPa/A, i about 0.1 A
         self._P = [[p0, 0.0], [0.0, p0 * 1e4]]
-        self._hist: deque[tuple[float, float, float]] = deque(maxlen=int(self.params["id_window"]) + 1)
-        self._i_prev: float | None = None
         self._samples = 0
         self._line = (slope, offset)
 

@@ -76,8 +76,9 @@ class ZeroLearner:
         """One sample of every sensor [Pa], taken while the caller knows the vehicle stands."""
         if self.state != LEARNING:
             return
-        if len(readings) != self.sensors or not self.at_rest(readings):
-            self._begin_again()
+        if len(readings) != self.sensors or not all(math.isfinite(p) for p in readings) \
+                or not self.at_rest(readings):
+            self._begin_again()  # a sample not at rest, or one without a number, begins the window again
             return
         for j, p in enumerate(readings):
             self._sum[j] += p
@@ -101,7 +102,8 @@ class ZeroLearner:
         """The standstill is over: learning ends; without a complete window no offset is used."""
         if self.state == LEARNING:
             self.state, self.why = NOT_LEARNT, f"{why} after {self.samples} of {self.window} samples at rest"
-            self._begin_again()
+            self.samples = 0
+            self._sum = [0.0] * self.sensors
 
     def correct(self, j: int, reading: float) -> float:
         """Sensor ``j``'s reading [Pa] with its learnt zero removed."""

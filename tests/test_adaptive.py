@@ -78,3 +78,20 @@ def test_a_steady_hold_teaches_it_nothing() -> None:
 def test_bad_identification_parameters_are_refused(bad) -> None:
     with pytest.raises(ConfigError, match=next(iter(bad))):
         make_controller("smc-lpd-adaptive", **bad)
+
+
+def test_a_reset_keeps_the_identified_line_and_forget_line_goes_back_to_the_table() -> None:
+    c = make_controller("smc-lpd-adaptive")
+    # drive one law by hand through the same identification, then reset it as the ECU does on RESUME
+    for k in range(300):
+        pw = 0.3e6 + 0.008e6 * k
+        c.step(Measurement(pw + 0.25e6, pw, pw + 0.004e6, pw_ref_rate=0.8e6))
+    learnt = (c.components["id_slope_mA_MPa"], c.components["id_offset_mA"], c.components["id_samples"])
+    assert learnt[2] > 100 and learnt[:2] != pytest.approx((nominal().slope_mA_per_MPa, nominal().offset * 1e3))
+    c.reset()
+    c.step(Measurement(2.0e6, 1.0e6, 1.0e6))
+    assert (c.components["id_slope_mA_MPa"], c.components["id_offset_mA"]) == pytest.approx(learnt[:2])
+    c.forget_line()
+    c.step(Measurement(2.0e6, 1.0e6, 1.0e6))
+    assert c.components["id_slope_mA_MPa"] == pytest.approx(nominal().slope_mA_per_MPa)
+    assert c.components["id_samples"] == 0

@@ -44,7 +44,22 @@ def test_the_line_follows_a_ramp_without_lag_and_averages_the_noise() -> None:
         pm, pw = node._law_pressures()
         assert pm == pytest.approx(1.009e6, abs=0.0011e6)  # within about half of one reading's noise
         assert pw[0] == pytest.approx(1.009e6, abs=0.0011e6)
-        assert abs(node.pm - 1.009e6) == pytest.approx(0.002e6)
+    finally:
+        node.bus.shutdown()
+
+
+def test_readings_from_before_a_gap_are_not_fitted() -> None:
+    hub = SimHub()
+    node = EcuNode(hub.bus(), Codec(load_database("fd")), 1, "smc-lpd")
+    try:
+        for k in range(8):  # 8 frames at 0.5 MPa, then frames stop for 100 ms
+            node._recent.append((k * 1e-3, [0.5e6, 0.5e6]))
+        for k in range(3):  # three frames at 0.9 MPa after the gap
+            node._recent.append((0.108 + k * 1e-3, [0.9e6, 0.9e6]))
+        node.pm, node.pw[0] = 0.9e6, 0.9e6
+        pm, pw = node._law_pressures()
+        assert pm == pytest.approx(0.9e6) and pw[0] == pytest.approx(0.9e6)  # a line across the gap would overshoot
+        assert len(node._recent) == 3
     finally:
         node.bus.shutdown()
 

@@ -66,6 +66,17 @@ def test_what_the_run_saw_sets_the_verdict(changes: dict, info: dict, status: st
     assert got == status and any(words in p for p in problems), problems
 
 
+def test_the_standstill_counts_in_the_frames_and_the_span_a_run_must_have() -> None:
+    # a 4 s scenario after a 0.3 s standstill: 4300 frames over 4.3 s, the scenario window 4 s
+    whole = _entry(frames={"PlantPressures": 4300, "ValveCommandA": 430}, log_span_s=4.3)
+    assert judge(whole, REALTIME, 4.0, faults=False, standstill=0.3)[:2] == ("ok", [])
+    short = _entry(frames={"PlantPressures": 4000, "ValveCommandA": 400}, log_span_s=4.0)  # 300 frames lost
+    status, problems, _ = judge(short, REALTIME, 4.0, faults=False, standstill=0.3)
+    assert status == "degraded", problems
+    assert any("4000 of the 4300 PlantPressures" in p for p in problems)
+    assert any("spans 4.000 s of a 4.3 s run" in p for p in problems)
+
+
 def test_an_unreadable_log_fails_and_statuses_order() -> None:
     assert judge(None, {}, 4.0, faults=False)[0] == "failed"
     assert worst(["ok", "degraded", "ok"]) == "degraded" and worst(["degraded", "failed"]) == "failed"

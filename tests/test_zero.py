@@ -54,6 +54,16 @@ def test_a_pressed_pedal_is_not_rest_and_a_short_standstill_learns_nothing() -> 
     assert z.state == NOT_LEARNT and z.offsets == [0.0, 0.0, 0.0]
     assert "4 of 10 samples" in z.why
     assert ZeroLearner(2, 0).state == OFF
+    assert z.restarts == 1  # stopping is not a window begun again
+
+
+def test_a_reading_without_a_number_begins_the_window_again() -> None:
+    z = ZeroLearner(3, 5)
+    z.feed([float("nan"), 0.0, 0.0])
+    for _ in range(5):
+        z.feed([1 * KPA, 0.0, 0.0])
+    assert z.state == LEARNT and z.refused == [False, False, False]
+    assert z.offsets[0] == pytest.approx(1 * KPA)
 
 
 def _lockstep(sc, hook=None, dbc="fd", **ecu_kw):

@@ -145,6 +145,7 @@ def lockstep_x_realtime(scenario_name: str, table: Any, duration: float | None =
             walls.append(float(res["timing"]["wall_s"]))
             frames = int(res["recorder"]["frames"])
     wall = statistics.median(walls)
+    sim = sc.node_time(sim)  # the run simulates the rig's standstill too
     return {"x_realtime": sim / wall if wall > 0 else float("nan"), "simulated_s": sim, "wall_s": wall,
             "frames_logged": frames}
 

@@ -52,11 +52,12 @@ class EcuNode(Node):
     when it is valid again).
 
     Sensor zeros: while the rig holds its standstill (RigState wait, every demand zero) the ECU stays in
-    init, valves off, and learns each pressure sensor's zero over ``zero_window_s`` of PlantPressures
-    (:class:`ecu.zero.ZeroLearner`); every reading it uses afterwards has its sensor's zero removed. A zero out
-    of bounds is refused: that sensor's channel (every channel, for the master sensor) stays off and EcuFaults
-    bit 5 is raised. A standstill that ends before the window is full leaves the zeros at 0 (reported as
-    ``not learnt``); ``zero_window_s`` 0 turns learning off.
+    init, valves off, until it has learnt each pressure sensor's zero from ``zero_window_s`` of PlantPressures
+    (:class:`ecu.zero.ZeroLearner`); then it runs (a law may then energise a coil below its opening current,
+    e.g. smc-lpd's 86 mA at zero drop, which moves no pressure); every reading it uses afterwards has its
+    sensor's zero removed. A zero out of bounds is refused: that sensor's channel (every channel, for the
+    master sensor) stays off and EcuFaults bit 5 is raised. A standstill that ends before the window is full
+    leaves the zeros at 0 (reported as ``not learnt``); ``zero_window_s`` 0 turns learning off.
 
     The laws' pressures: a straight line fitted to the newest ``fit_frames`` readings, evaluated at the newest
     frame's time. A period brings ten frames and the law runs once; the fit averages the sensor noise down (to
@@ -147,6 +148,7 @@ class EcuNode(Node):
         if not 1 <= int(fit_frames) <= 50:
             raise ConfigError(f"fit_frames {fit_frames}: give 1 (the newest reading) to 50 frames")
         self.fit_frames = int(fit_frames)
+        self._pp_period = pp_period
         # the newest readings (bus time, [pm, pw1..]) the laws' pressures are fitted to
         self._recent: deque[tuple[float, list[float]]] = deque(maxlen=self.fit_frames)
         self._pp = self.receiver("PlantPressures")
@@ -293,6 +295,7 @@ class EcuNode(Node):
                 faults |= FAULT_DEMAND_LOST
             if faults and self.state == STATE_RUN:
                 self.state = STATE_SAFE
+                self._recent.clear()  # the fit must not draw a line across the gap
                 self.stats["safe_entries"] += 1
                 if faults & FAULT_DEMAND_LOST:
                     self.stats["demand_safe_entries"] += 1
@@ -306,6 +309,7 @@ class EcuNode(Node):
             elif not faults and self.state == STATE_SAFE and self._fresh and self._demand_fresh:
                 self.state = STATE_RUN
                 self.stats["resumptions"] += 1
+                self._recent.clear()
                 for c in self.ctrls:
                     c.reset()
                 self.event(t_s, "RESUME", "ecu", "valid PlantPressures and demand again")
@@ -375,6 +379,12 @@ class EcuNode(Node):
         if self.fit_frames <= 1 or len(r) < 3:
             return self.pm, list(self.pw[: self.n])
         t0 = r[-1][0]
+        # only readings of the window itself: frames that stopped and came back leave older ones behind
+        horizon = (self.fit_frames + 1) * self._pp_period
+        while r and not -horizon <= r[0][0] - t0 <= 0.0:
+            r.popleft()
+        if len(r) < 3:
+            return self.pm, list(self.pw[: self.n])
         ts = [t - t0 for t, _ in r]
         m = len(ts)
         tm = sum(ts) / m

@@ -94,9 +94,8 @@ class PlantNode(Node):
         # how far ahead BrakePressureDemandNext looks: one cycle of the demand frames (the DBC's)
         self.demand_period = self.cycle_of("BrakePressureDemand")
         self._demand_ticks = round(self.demand_period / self.tick_s)
-        #: the scenario's standstill in plant ticks, a whole number of demand slots
-        self.standstill_ticks = -(-int(round(sc.standstill_s / self.tick_s)) // self._demand_ticks) \
-            * self._demand_ticks
+        #: the scenario's standstill in plant ticks, a whole number of demand slots (Scenario.standstill)
+        self.standstill_ticks = int(round(sc.standstill(self.demand_period) / self.tick_s))
         # scenario time 0 in plant ticks; None while the rig waits for the ECU
         self.start_tick: int | None = self.standstill_ticks if start == "now" else None
         if self.start_tick:

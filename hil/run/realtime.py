@@ -214,7 +214,7 @@ def run_realtime(
                 return plan[0][0] if plan else None
 
             progress_bar(wait_for, lambda: {r for r in ("plant", "ecu") if r in active} - results.keys(),
-                      duration, controller, progress, start_ns, supervise,
+                      sc.node_time(duration), controller, progress, start_ns, supervise,
                       sample_rss if opts.soak else None, opts.rss_warmup_s)
     except KeyboardInterrupt:
         interrupts.consume()  # taken: the shutdown below waits without raising it again

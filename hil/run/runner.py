@@ -190,7 +190,7 @@ def run(
     def record(name: str, entry: dict[str, Any] | None, info: dict[str, Any], extra: list[str]) -> None:
         status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
                                                   duration, faults is not None and bool(faults.faults),
-                                                  rates=verdict.rates_of(codec))
+                                                  rates=verdict.rates_of(codec), standstill=sc.standstill())
         block = dict(entry) if entry is not None else {}
         block.update(status=status, problems=problems)
         if skipped:
@@ -266,7 +266,7 @@ def run(
     final = summary["status"]
     if lockstep and sim_wall > 0:
         wall = time.perf_counter() - wall0
-        simulated = duration * len(controllers)
+        simulated = sc.node_time(duration) * len(controllers)
         summary["lockstep"] = {
             "simulated_s": simulated,
             "simulation_wall_s": round(sim_wall, 3),

@@ -5,6 +5,7 @@ The periods are not here: they are the DBC's cycle times (:meth:`hil.sim.kernel.
 
 from __future__ import annotations
 
-ALL_CONTROLLERS = ("pwm", "ol-lpd", "smc", "smc-lpd")  #: `--controller all`, in the paper's order
+#: `--controller all`: the paper's four methods in its order, then this project's adaptive law (Table 2's rows)
+ALL_CONTROLLERS = ("pwm", "ol-lpd", "smc", "smc-lpd", "smc-lpd-adaptive")
 START_DELAY_S = 0.3  #: from "everyone connected" to the common start instant [s]
 READY_TIMEOUT_S = 30.0  #: longest wait for a child to report ready [s]

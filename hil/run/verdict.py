@@ -63,7 +63,8 @@ def worst(statuses: list[str]) -> str:
 
 
 def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, faults: bool,
-          expected_clients: int = 3, rates: dict[str, float] | None = None) -> tuple[str, list[str], list[str]]:
+          expected_clients: int = 3, rates: dict[str, float] | None = None, standstill: float = 0.0
+          ) -> tuple[str, list[str], list[str]]:
     """(status, problems, checks left out) of one controller's run.
 
     ``entry`` is :func:`hil.analysis.report.analyse` of its log plus what the runner added (None when the log could
@@ -78,19 +79,20 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         failed.append("the run's candump.log could not be read back")
         return "failed", failed, skipped
     frames = entry.get("frames", {})
-    expected = int(round(duration * expected_hz.get("PlantPressures", 1000.0)))
+    run_s = standstill + duration  # the rig's standstill comes before the scenario's duration
+    expected = int(round(run_s * expected_hz.get("PlantPressures", 1000.0)))
     got = int(frames.get("PlantPressures", 0))
     if expected > 0:
         frac = got / expected
-        msg = f"the log holds {got} of the {expected} PlantPressures frames of a {duration:g} s run ({frac:.1%})"
+        msg = f"the log holds {got} of the {expected} PlantPressures frames of a {run_s:g} s run ({frac:.1%})"
         if frac < MIN_FRACTION_FAILED:
             failed.append(msg)
         elif frac < MIN_FRACTION:
             degraded.append(msg)
     span = float(entry.get("log_span_s", 0.0))
-    if span < duration - 0.05:
-        (failed if span < MIN_FRACTION_FAILED * duration else degraded).append(
-            f"the log spans {span:.3f} s of a {duration:g} s run")
+    if span < run_s - 0.05:
+        (failed if span < MIN_FRACTION_FAILED * run_s else degraded).append(
+            f"the log spans {span:.3f} s of a {run_s:g} s run")
     tracking = entry.get("tracking")
     if tracking is None:
         degraded.append("no demand frames of a running scenario in the log: tracking judged against PressureRef")

@@ -5,12 +5,16 @@ Pure; the TOML files and their loader are :mod:`hil.scenarios`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Any
 
 from plant.profiles import Profile
 
-__all__ = ["Scenario"]
+__all__ = ["STANDSTILL_SLOT_S", "Scenario"]
+
+#: the rig's demand slot (BrakePressureDemand's 10 ms cycle in the packaged DBCs): a standstill is whole slots
+STANDSTILL_SLOT_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -35,9 +39,15 @@ class Scenario:
         """The demand, under the name the offline experiments (no CAN) use for it."""
         return self.demand
 
+    def standstill(self, slot: float = STANDSTILL_SLOT_S) -> float:
+        """The standstill [s] as the rig holds it: rounded up to whole demand slots, so that scenario time 0
+        falls on a slot and the first running demand frame carries t = 0."""
+        n = round(self.standstill_s / slot, 9)
+        return math.ceil(n) * slot
+
     def node_time(self, duration: float | None = None) -> float:
         """Seconds a rig runs for ``duration`` (default: the scenario's) of scenario time: standstill first."""
-        return self.standstill_s + (self.duration if duration is None else duration)
+        return self.standstill() + (self.duration if duration is None else duration)
 
     @property
     def channels(self) -> int:

@@ -35,8 +35,10 @@ class PlausibilityError(HilError):
 class Limits:
     """Plausible ranges of what the ECU and the plant receive."""
 
-    p_min: float = -0.05e6  #: lowest plausible pressure reading [Pa] (the sensors clip at 0)
-    p_max: float = 10.0e6  #: highest plausible reading [Pa]: the sensors' full scale (DBC raw max is 10.23 MPa)
+    #: lowest plausible pressure reading [Pa]: the sensors read down to -0.1 MPa, but a healthy one at rest reads
+    #: at most its offset (5 kPa) and noise below zero
+    p_min: float = -0.05e6
+    p_max: float = 10.0e6  #: highest plausible reading [Pa]: the sensors' full scale (the DBC's max is 10.13 MPa)
     wheel_above_master: float = 0.5e6  #: a wheel pressure this far above the master is implausible [Pa]
     #: largest pressure reference [Pa]; a node sets it to its DBC's PressureDemand range (hil.nodes.base.dbc_limits)
     ref_max: float = math.inf
