@@ -342,7 +342,11 @@ def _tracking(procs: _Procs, ch: str, name: str, *ecu_extra: str) -> list[float]
         assert "table: " + ecu_extra[-1] in procs.stderr(ecu)
     tracking = demand_tracking(load_log(log_path), 2)
     assert tracking is not None and tracking["span_s"] == pytest.approx(6.0, abs=0.05)
-    return [float(v) for v in tracking["rmse_MPa_by_channel"]]  # type: ignore[union-attr]
+    rmse = [float(v) for v in tracking["rmse_MPa_by_channel"]]  # type: ignore[union-attr]
+    # what the ECU said, for a failure's message: its state, faults, learnt zeros, E2E counts
+    procs.last_ecu = "" if ecu is None else (  # type: ignore[attr-defined]
+        procs.stderr(ecu)[-1500:] + Path(ecu.out_path).read_text(errors="replace")[-3000:])  # type: ignore[attr-defined]
+    return rmse
 
 
 @pytest.mark.realtime
@@ -350,9 +354,10 @@ def _tracking(procs: _Procs, ch: str, name: str, *ecu_extra: str) -> list[float]
 def test_ol_lpd_tracks_with_the_calibrated_table(rig: tuple[_Procs, str], table: dict) -> None:
     procs, ch = rig
     with_table = _tracking(procs, ch, "with-table", "--table", str(table["_path"]))
+    ecu_said = procs.last_ecu  # type: ignore[attr-defined]
     nominal = _tracking(procs, ch, "nominal")
     print(f"ol-lpd RMSE per channel: with the table {with_table}, nominal table {nominal}")
-    assert max(with_table) <= 0.03, with_table
+    assert max(with_table) <= 0.03, (with_table, ecu_said)
     assert max(nominal) > 0.1, nominal  # the criterion can fail: the valve-1 table does not fit valves 2, 3
 
 

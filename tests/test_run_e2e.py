@@ -97,7 +97,8 @@ def _check_log(out: Path, summary: dict) -> None:
         idx = np.searchsorted(tr, tw, side="right") - 1
         ok = (idx >= 0) & (tw >= t0) & (tw <= t1)
         rmse = float(np.sqrt(np.mean((pw[ok] - pr[idx[ok]]) ** 2)))
-        assert rmse <= 0.02, f"channel {ch}: RMSE {rmse:.4f} MPa over CAN"
+        assert rmse <= 0.02, (f"channel {ch}: RMSE {rmse:.4f} MPa over CAN; the ECU: "
+                              f"{summary.get('nodes', {}).get('ecu', {}).get('safety')}; {summary['problems']}")
         assert rmse == pytest.approx(
             summary["controllers"]["smc-lpd"]["rmse_MPa_by_channel"][ch - 1], abs=1e-9
         )

@@ -77,6 +77,15 @@ def test_the_standstill_counts_in_the_frames_and_the_span_a_run_must_have() -> N
     assert any("spans 4.000 s of a 4.3 s run" in p for p in problems)
 
 
+def test_a_refused_sensor_zero_degrades_the_run_even_with_faults_injected() -> None:
+    nodes = {"ecu": {"e2e": {}, "safety": {"safe_entries": 0, "sensor_zero": {
+        "state": "learnt", "refused": [False, False, True, False], "offsets_MPa": [0.001, 0.0, 0.0, 0.002],
+        "limit_MPa": 0.02}}}}
+    for faults in (False, True):
+        status, problems, _ = judge(_entry(nodes=nodes), REALTIME, 4.0, faults=faults)
+        assert status == "degraded" and any("zero of the wheel 2 sensor" in p for p in problems), problems
+
+
 def test_an_unreadable_log_fails_and_statuses_order() -> None:
     assert judge(None, {}, 4.0, faults=False)[0] == "failed"
     assert worst(["ok", "degraded", "ok"]) == "degraded" and worst(["degraded", "failed"]) == "failed"

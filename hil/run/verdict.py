@@ -123,6 +123,13 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         safe = entry.get("nodes", {}).get("ecu", {}).get("safety", {}).get("safe_entries", 0)
         if safe:
             degraded.append(f"the ECU entered its safe state {safe} time(s)")
+    zero = entry.get("nodes", {}).get("ecu", {}).get("safety", {}).get("sensor_zero") or {}
+    refused = [j for j, bad in enumerate(zero.get("refused", [])) if bad]
+    if refused:  # a sensor fault the ECU found at the standstill: its channels were held off all run
+        which = ", ".join("master" if j == 0 else f"wheel {j}" for j in refused)
+        degraded.append(f"the ECU refused the zero of the {which} sensor(s) at the standstill (beyond "
+                        f"+-{zero.get('limit_MPa', 0.02):g} MPa, offsets {zero.get('offsets_MPa')} MPa): "
+                        "those channels were held off")
     for problem in entry.get("log_problems", []) or []:
         degraded.append(f"log: {problem}")
     if entry.get("report_problem"):
