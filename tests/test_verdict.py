@@ -126,7 +126,9 @@ def test_a_dead_recorder_fails_the_run(tmp_path: Path) -> None:
         assert rec, "no recorder process found"
         time.sleep(3.0)
         os.kill(rec[0], signal.SIGKILL)
-        _, err = p.communicate(timeout=60)
+        # the runner's own bounds come first: the nodes' deadline (start delay + run + 30 s), 10 s for the
+        # recorder's last word, the reaping; this harness waits longer than all of them together
+        _, err = p.communicate(timeout=150)
     finally:
         if p.poll() is None:
             p.kill()
