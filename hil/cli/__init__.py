@@ -23,7 +23,7 @@ class _Parser(argparse.ArgumentParser):
 COMMANDS = {
     "run": "run", "plant": "node", "ecu": "node", "record": "record", "bus": "bus", "vcan": "bus",
     "check-log": "check_log", "faults": "faults", "soak": "soak", "calibrate": "calibrate", "paper": "paper",
-    "bench": "bench", "campaign": "campaign", "guest": "guest",
+    "bench": "bench", "campaign": "campaign", "guest": "guest", "export": "export",
 }
 
 

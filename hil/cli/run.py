@@ -38,6 +38,9 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--faults", metavar="FILE",
                    help="fault schedule (TOML, or YAML with pyyaml); see docs/reliability.md")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--mf4", action="store_true",
+                   help="also write candump.mf4 beside candump.log: the decoded signals with units, the raw frames and "
+                        "the DBC (`hil export`)")
     p.add_argument("--table", metavar="TABLE.json",
                    help="the ECU's calibration table from `hil calibrate` (default: the packaged nominal table)")
     param_options(p)
@@ -95,6 +98,7 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
         table=table,
         table_source=table_source,
         params=params,
+        mf4=args.mf4,
     )
     for name, entry in summary["controllers"].items():
         if "rmse_MPa" not in entry:
@@ -128,5 +132,8 @@ def _cmd_run(args: argparse.Namespace, run: Any) -> int:
     print(f"run {status}" + (":" if summary.get("problems") else ""), file=sys.stderr if status != "ok" else sys.stdout)
     for problem in summary.get("problems", []):
         print(f"  - {problem}", file=sys.stderr)
+    for entry in summary["controllers"].values():
+        if entry.get("mf4"):
+            print(f"wrote {entry['mf4']}")
     print(f"wrote {Path(args.out) / 'summary.json'}")
     return EXIT_CODES.get(status, 3)

@@ -77,7 +77,24 @@ def read_fault_log(out_dir: Path) -> list[dict[str, Any]]:
     return load_injections(path)
 
 #: what a run writes into its output folder; a new run removes these first, so a folder never mixes two runs
-RUN_OUTPUTS = ("summary.json", "candump.log", "report.png", "events.jsonl", "faults.jsonl")
+RUN_OUTPUTS = ("summary.json", "candump.log", "report.png", "events.jsonl", "faults.jsonl", "candump.mf4")
+
+
+def write_mf4(entry: dict[str, Any], dbc: str | None) -> None:
+    """``hil run --mf4``: candump.mf4 beside the controller's candump.log (``entry["log"]``), in ``entry["mf4"]``;
+    when it cannot be written, no file and no ``mf4`` key: the reason joins ``report_problem`` (the run is
+    degraded, its figures stand)."""
+    from hil.analysis.export import export_log
+    from hil.errors import HilError
+
+    target = Path(entry["log"]).with_name("candump.mf4")
+    try:
+        export_log(entry["log"], target, "mf4", dbc)
+    except (HilError, OSError) as err:
+        problem = f"{target}: not written ({err})"
+        entry["report_problem"] = f"{entry['report_problem']}; {problem}" if entry.get("report_problem") else problem
+        return
+    entry["mf4"] = str(target)
 
 
 def clear_outputs(out: Path, controllers: list[str]) -> list[str]:

@@ -31,7 +31,7 @@ from hil.errors import ConfigError
 from hil.run.buses import BusSpec, resolve_bus
 from hil.run.children import RunOptions
 from hil.run.lockstep import run_lockstep
-from hil.run.outputs import clear_outputs, write_events, write_summary
+from hil.run.outputs import clear_outputs, write_events, write_mf4, write_summary
 from hil.run.realtime import run_realtime
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
@@ -135,9 +135,10 @@ def run(
     table: Any = None,
     table_source: str | None = None,
     params: dict[str, float] | None = None,
+    mf4: bool = False,
 ) -> dict[str, Any]:
     """Run each controller in turn; write DIR[/<controller>]/candump.log, report.png, events.jsonl,
-    faults.jsonl (with ``faults``) and DIR/summary.json.
+    faults.jsonl (with ``faults``), candump.mf4 (with ``mf4``) and DIR/summary.json.
 
     ``faults`` is a :class:`hil.run.faults.FaultSchedule` (``FaultSchedule.load(path)`` or built in Python).
     """
@@ -188,6 +189,8 @@ def run(
     current: list[Path | None] = [None]  # the run folder of the controller running now
 
     def record(name: str, entry: dict[str, Any] | None, info: dict[str, Any], extra: list[str]) -> None:
+        if mf4 and entry is not None:  # from the log the entry was read from; a failure degrades the run
+            write_mf4(entry, dbc_path)
         status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
                                                   duration, faults is not None and bool(faults.faults),
                                                   rates=verdict.rates_of(codec), standstill=sc.standstill())
