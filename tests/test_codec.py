@@ -33,6 +33,8 @@ def _payload(msg: cantools.database.can.Message) -> st.SearchStrategy[dict[str, 
 
 def _cantools_reference(msg: cantools.database.can.Message, values: dict[str, float], counter: int) -> bytes:
     # cantools packs the payload and the counter; the CRC is then computed over cantools' own bytes.
+    if "Crc" not in [sig.name for sig in msg.signals]:  # the diagnostic frames carry no E2E trailer
+        return bytes(msg.encode(values, strict=True))
     frame = bytearray(msg.encode({**values, "AliveCounter": counter, "Crc": 0}, strict=True))
     e2e.protect(msg.frame_id, frame, counter)
     return bytes(frame)

@@ -58,7 +58,7 @@ LAYOUT = [
         )
     ],
     ("EcuStatusA", "ActiveController", 0, 4, 1, 0, 0, 6),
-    ("EcuStatusA", "EcuFaults", 4, 8, 1, 0, 0, 63),
+    ("EcuStatusA", "EcuFaults", 4, 8, 1, 0, 0, 127),
     ("EcuStatusA", "PressureRef1", 12, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusA", "PressureRef2", 24, 12, 0.0025, 0, 0, 10.2375),
     ("EcuStatusA", "EcuState", 36, 3, 1, 0, 0, 2),
@@ -82,8 +82,11 @@ def test_default_path_is_the_packaged_file() -> None:
     assert path.parts[-2:] == ("dbc", "brake_hil.dbc")
 
 
+DIAG = ["DiagRequest", "DiagResponse", "DiagFunctionalRequest"]
+
+
 def test_nodes(db: Database) -> None:
-    assert {node.name for node in db.nodes} == {"PLANT", "ECU"}
+    assert {node.name for node in db.nodes} == {"PLANT", "ECU", "TESTER"}
 
 
 @pytest.mark.parametrize("name", MESSAGES)
@@ -284,7 +287,7 @@ def test_bus_load_four_channels_under_half(db: Database) -> None:
     assert report["total"] <= 0.50
     assert report["total"] == pytest.approx((135_000 + 8 * 13_500 + 1_350) / 500_000)  # 0.4887
     assert report["messages"]["PlantPressures"]["load"] == pytest.approx(0.27)
-    assert report["skipped"] == []
+    assert report["skipped"] == DIAG  # on request only: ISO-TP frames of a tester's session
     table = format_budget(report)
     assert "| 0x100 | PlantPressures | 8 | 1 ms | 135 | 135,000 | 27.00 % |" in table
     assert "**48.87 %**" in table
@@ -292,7 +295,7 @@ def test_bus_load_four_channels_under_half(db: Database) -> None:
 
 def test_bus_load_two_channels_drops_the_second_pair(db: Database) -> None:
     report = bus_load(db, channels=2)
-    assert set(report["skipped"]) == {"PlantStatusB", "ValveCommandB", "EcuStatusB"}
+    assert set(report["skipped"]) == {"PlantStatusB", "ValveCommandB", "EcuStatusB", *DIAG}
     assert report["total"] == pytest.approx((135_000 + 5 * 13_500 + 1_350) / 500_000)  # demand frames always
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -201,7 +202,11 @@ def test_mf4_counts_what_the_dbc_does_not_decode(hostile_log: Path, tmp_path: Pa
 def test_messages_without_signals_and_a_raw_payload(tmp_path: Path, run_dir: Path) -> None:
     """Diagnostic frames declared in the DBC with no signals (0x740) or one raw payload signal (0x748)."""
     dbc = tmp_path / "diag.dbc"
-    dbc.write_text(default_dbc_path().read_text().replace(
+    # the packaged DBC's own diagnostic messages (with a 64-bit payload signal) give way to this test's pair
+    text = re.sub(r"BO_ (1856|1864|2015) .*?\n\n", "", default_dbc_path().read_text(), flags=re.S)
+    text = "".join(line for line in text.splitlines(keepends=True)
+                   if not re.search(r"BO_ (1856|1864|2015)\b", line))
+    dbc.write_text(text.replace(
         "BO_ 256 PlantPressures:", 'BO_ 1856 DiagRequest: 8 Vector__XXX\n\nBO_ 1864 DiagResponse: 8 ECU\n'
         ' SG_ Payload : 0|56@1+ (1,0) [0|0] "" Vector__XXX\n\nBO_ 256 PlantPressures:', 1))
     lines = (run_dir / "candump.log").read_text().splitlines()[:50]

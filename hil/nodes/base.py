@@ -59,6 +59,7 @@ FAULT_IMPLAUSIBLE = 4
 FAULT_COMMAND_LIMITED = 8
 FAULT_DEMAND_LOST = 16
 FAULT_SENSOR_ZERO = 32  #: a sensor's zero learnt at standstill was out of bounds (ecu.zero); its channel is off
+FAULT_SENSOR_MODEL = 64  #: the model-based monitors (ecu.monitor) found a sensor stuck, biased or drifting
 STATE_INIT, STATE_RUN, STATE_SAFE = 0, 1, 2
 
 
@@ -166,6 +167,8 @@ class Node:
         self.limits: plausibility.Limits = plausibility.DEFAULT_LIMITS  #: subclasses set their own
         self.rx_timestamp = 0.0  #: bus timestamp of the frame being consumed [s since the epoch]
         self.soak = False
+        #: frame ID -> callable(can.Message) for frames that bypass the E2E receivers (ISO-TP diagnostics)
+        self.raw_handlers: dict[int, Any] = {}
         self._soak_seq = 0
         self.tx_ok = 0  # frames handed to the bus without error (soak frames excluded)
         self.t = 0.0
@@ -273,6 +276,10 @@ class Node:
                 continue
             rx = rxs.get(msg.arbitration_id)
             if rx is None:
+                handler = self.raw_handlers.get(msg.arbitration_id)
+                if handler is not None:
+                    handler(msg)
+                    continue
                 if self.codec.name_of(msg.arbitration_id) is None:
                     stats["rx_unknown"] += 1
                     if msg.arbitration_id not in SOAK_IDS.values():

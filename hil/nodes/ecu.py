@@ -12,6 +12,7 @@ import can
 from core.units import MPA
 from ecu import ECU_PERIOD, SAFE_COMMAND, Command, controller_input_window, make_controller
 from ecu.calibration import CalibrationTable, nominal
+from ecu.monitor import MonitorParams, SensorMonitor
 from ecu.zero import LEARNT, ZeroLearner
 from hil.errors import ConfigError
 from hil.nodes.base import (
@@ -19,6 +20,7 @@ from hil.nodes.base import (
     FAULT_DEMAND_LOST,
     FAULT_IMPLAUSIBLE,
     FAULT_SENSOR_INVALID,
+    FAULT_SENSOR_MODEL,
     FAULT_SENSOR_TIMEOUT,
     FAULT_SENSOR_ZERO,
     STATE_INIT,
@@ -89,6 +91,8 @@ class EcuNode(Node):
         limits: plausibility.Limits = plausibility.DEFAULT_LIMITS,
         zero_window_s: float = 0.2,
         fit_frames: int | None = None,
+        monitor: MonitorParams | None | bool = True,
+        diagnostics: bool = True,
     ) -> None:
         n = int(channels)
         if not 1 <= n <= 4:
@@ -151,6 +155,13 @@ class EcuNode(Node):
         self._pp_period = pp_period
         # the newest readings (bus time, [pm, pw1..]) the laws' pressures are fitted to
         self._recent: deque[tuple[float, list[float]]] = deque(maxlen=self.fit_frames)
+        pp_msg = codec.database.get_message_by_name("PlantPressures")
+        quantum = [pp_msg.get_signal_by_name(sig).scale * MPA
+                   for sig in ("MasterPressure", *(f"WheelPressure{ch + 1}" for ch in range(n)))]
+        #: the model-based sensor monitors (ecu.monitor); None when turned off
+        self.monitor = None if monitor is False else SensorMonitor(
+            n, tables, self.period, None if monitor is True else monitor, frame_quantum_Pa=quantum)
+        self._diag_bad = [False] * n  # channels held off for a sensor fault the monitors found (latched)
         self._pp = self.receiver("PlantPressures")
         self._dem_rx = self.receiver("BrakePressureDemand")
         self.pm = 0.0
@@ -178,7 +189,15 @@ class EcuNode(Node):
         self.commands: list[Command] = [SAFE_COMMAND] * self.n
         self.steps = 0
         self.stats.update(safe_entries=0, resumptions=0, channel_off=0, implausible_values=0,
-                          plant_timeouts_reported=0, demand_safe_entries=0)
+                          plant_timeouts_reported=0, demand_safe_entries=0, sensor_faults=0)
+        self._was_run = False
+        self.coil_current = [math.nan] * 4  #: coil currents the plant reports (PlantStatusA/B) [A]
+        self.master_bad_now = False  # a frame of this period had an implausible master pressure
+        self.diag = None
+        if diagnostics and "DiagRequest" in codec.message_names:
+            from hil.nodes.diag import EcuDiagnostics
+
+            self.diag = EcuDiagnostics(self)
 
     def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
         if name == "PlantPressures":
@@ -191,6 +210,7 @@ class EcuNode(Node):
             problem = plausibility.master_problem(pm, self.limits)
             if problem is not None:
                 self.event(t_s, "IMPLAUSIBLE", name, problem)
+                self.master_bad_now = True
                 return False
             any_ok = False
             for ch in range(self.n):
@@ -208,6 +228,11 @@ class EcuNode(Node):
                     self.stats["implausible_values"] += 1
             self.pm = pm
             self._fresh = True
+            if self.monitor is not None:
+                still = self._demand_seen and self.rig_state == 0 and not any(self.demand[: self.n])
+                raws = [v["MasterPressure"], *(v[f"WheelPressure{ch + 1}"] for ch in range(self.n))]
+                self.monitor.feed(self.rx_timestamp, pm, [zero.correct(ch + 1, raws[ch + 1]) for ch in range(self.n)],
+                                  still, raws)
             if self.fit_frames > 1:
                 self._recent.append((self.rx_timestamp, [pm, *self.pw[: self.n]]))
             return any_ok
@@ -239,6 +264,8 @@ class EcuNode(Node):
         # PlantStatusA/B: the plant's own view of its channels, kept for diagnostics
         first = 1 if name == "PlantStatusA" else 3
         for ch in (first, first + 1):
+            if ch <= self.n and f"CoilCurrent{ch}" in v:
+                self.coil_current[ch - 1] = v[f"CoilCurrent{ch}"]
             key = f"CommandTimeout{ch}"
             if ch <= self.n and key in v:
                 flag = int(v[key])
@@ -271,6 +298,12 @@ class EcuNode(Node):
     def step(self, t_s: float) -> None:
         """One control period at ``t_s`` seconds of this node's time (only events and timeouts use it)."""
         self.t = t_s
+        if self.diag is not None and self.diag.calibration is not None:
+            self.diag.run_calibration(t_s)  # the calibration routine has the valves (hil.nodes.diag)
+            self.diag.step(t_s)
+            self.steps += 1
+            return
+        self.master_bad_now = False
         self._fresh = False
         self._demand_fresh = False
         self._next_fresh = False
@@ -296,6 +329,8 @@ class EcuNode(Node):
             if faults and self.state == STATE_RUN:
                 self.state = STATE_SAFE
                 self._recent.clear()  # the fit must not draw a line across the gap
+                if self.monitor is not None:
+                    self.monitor.forget_history()
                 self.stats["safe_entries"] += 1
                 if faults & FAULT_DEMAND_LOST:
                     self.stats["demand_safe_entries"] += 1
@@ -310,10 +345,13 @@ class EcuNode(Node):
                 self.state = STATE_RUN
                 self.stats["resumptions"] += 1
                 self._recent.clear()
+                if self.monitor is not None:
+                    self.monitor.forget_history()
                 for c in self.ctrls:
                     c.reset()
                 self.event(t_s, "RESUME", "ecu", "valid PlantPressures and demand again")
         self._update_channels(t_s)
+        self._monitor(t_s)
         # The reference of this period is the demand half a demand period ahead, the midpoint of PressureDemand
         # and PressureDemandNext (when both came this period), its rate the step between them. The frame's age
         # at this step is anywhere in 0..10 ms (the rig's and the ECU's phases are unrelated), so the midpoint
@@ -332,7 +370,8 @@ class EcuNode(Node):
         commands: list[Command] = []
         for ch in range(self.n):
             cmd = SAFE_COMMAND
-            if self.state == STATE_RUN and not self._ch_off[ch] and not self._zero_bad[ch]:
+            if self.state == STATE_RUN and not self._ch_off[ch] and not self._zero_bad[ch] \
+                    and not self._diag_bad[ch]:
                 try:
                     meas = plausibility.measurement(pm_law, pw_law[ch], self.refs[ch], self.temperature,
                                                     self.limits, pw_ref_rate=rates[ch])
@@ -347,12 +386,94 @@ class EcuNode(Node):
             faults |= FAULT_IMPLAUSIBLE
         if any(self._zero_bad):
             faults |= FAULT_SENSOR_ZERO
+        if any(self._diag_bad):
+            faults |= FAULT_SENSOR_MODEL
         self.commands = commands
         self.faults = faults
         self._send_frames(t_s)
         self.faults_seen |= self.faults
         self.send_soak(t_s)
         self.steps += 1
+
+    # -- what the diagnostics (hil.nodes.diag) read and change
+
+    def _fresh_for_diag(self) -> bool:
+        """The range checks ran this period: PlantPressures came and the ECU is past init."""
+        return self._fresh and self.state != STATE_INIT
+
+    def channel_bad_now(self, ch: int) -> bool:
+        return self._ch_bad_now[ch]
+
+    def set_table(self, ch: int, table: CalibrationTable, source: str) -> None:
+        """Give channel ``ch``'s law (and the monitors' prior) a new eq (21) table."""
+        tables = list(self.tables)
+        tables[ch] = table
+        self.tables = tables
+        ctrl = self.ctrls[ch]
+        ctrl.table = table  # type: ignore[attr-defined]
+        forget = getattr(ctrl, "forget_line", None)
+        if forget is not None:
+            forget()
+        ctrl.reset()
+        if self.monitor is not None:
+            self.monitor.tables[ch] = table
+            self.monitor.reset()
+        self.table_source = source
+        self.event(self.t, "TABLE", f"channel {ch + 1}", f"{table.slope_mA_per_MPa:.2f} mA/MPa + "
+                   f"{table.offset * 1e3:.2f} mA ({source})")
+
+    def forget_faults(self, t_s: float) -> None:
+        """After a ClearDiagnosticInformation: the channels the monitors held off are given back; the monitors
+        start again (a fault still there is found again)."""
+        if any(self._diag_bad):
+            self.event(t_s, "CHANNEL_ON", "ecu", "sensor faults cleared by a tester")
+        self._diag_bad = [False] * self.n
+        if self.monitor is not None:
+            self.monitor.found.clear()
+            self.monitor.forget_history()
+        for c in self.ctrls:
+            c.reset()
+
+    def power_on_reset(self, t_s: float, why: str) -> None:
+        """Start again as at power-on (ECUReset, the end of the calibration routine): state init, laws and
+        monitors reset, the channels held off for sensor faults given back. Kept, as in a production ECU's
+        non-volatile memory: the learnt sensor zeros, the DTCs and freeze frames, the tables."""
+        self.state = STATE_INIT
+        self._was_run = False
+        self._recent.clear()
+        self._ch_off = [False] * self.n
+        self._ch_good_periods = [0] * self.n
+        self._diag_bad = [False] * self.n
+        self.commands = [SAFE_COMMAND] * self.n
+        if self.monitor is not None:
+            self.monitor.found.clear()
+            self.monitor.forget_history()
+        for c in self.ctrls:
+            c.reset()
+        self.event(t_s, "RESET", "ecu", why)
+
+    def _monitor(self, t_s: float) -> None:
+        """Run the model-based sensor monitors over the period just past (ecu.monitor); a sensor fault they
+        find holds its channel off (every channel, for the master sensor) until a reset or a clear."""
+        mon = self.monitor
+        if mon is None:
+            return
+        currents: list[float | None] = []
+        active: list[bool] = []
+        for ch in range(self.n):
+            c = self.commands[ch]
+            currents.append(0.0 if int(c.mode) == 0 else c.current if int(c.mode) == 1 else None)
+            active.append(self.state == STATE_RUN and self._was_run and not self._ch_off[ch]
+                          and not self._zero_bad[ch] and not self._diag_bad[ch])
+        self._was_run = self.state == STATE_RUN
+        for f in mon.step(t_s, currents, active):
+            channels = range(self.n) if f.sensor == 0 else [f.sensor - 1]
+            for ch in channels:
+                self._diag_bad[ch] = True
+            which = "master sensor" if f.sensor == 0 else f"wheel sensor {f.sensor}"
+            self.stats["sensor_faults"] += 1
+            self.event(t_s, "SENSOR_FAULT", which, f"{f.kind} ({f.monitor} monitor): {f.detail}; "
+                       + ("every channel" if f.sensor == 0 else f"channel {f.sensor}") + " held off")
 
     #: the fit averages sensor noise; frames coarser than this carry their own rounding instead [MPa]
     FIT_MAX_STEP_MPA = 0.001
@@ -451,7 +572,7 @@ class EcuNode(Node):
         refs = self.refs
         status: dict[str, float] = {
             "ActiveController": self.controller_raw,
-            "EcuFaults": self.faults & 0x3F,
+            "EcuFaults": self.faults & 0x7F,
             "EcuState": self.state,
             "PressureRef1": refs[0],
         }
@@ -468,6 +589,8 @@ class EcuNode(Node):
         return {"state": self.state, "faults": self.faults, "faults_seen": self.faults_seen,
                 "demand_safe_entries": self.stats["demand_safe_entries"], "table": self.table_source,
                 "safe_entries": self.stats["safe_entries"], "resumptions": self.stats["resumptions"],
-                "sensor_timeout_periods": self.sensor_timeout_periods, "sensor_zero": self.zero.report()}
+                "sensor_timeout_periods": self.sensor_timeout_periods, "sensor_zero": self.zero.report(),
+                "monitor": None if self.monitor is None else self.monitor.report(),
+                "diagnostics": None if self.diag is None else self.diag.report()}
 
 

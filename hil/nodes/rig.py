@@ -71,12 +71,14 @@ class PlantNode(Node):
         limits: plausibility.Limits = plausibility.DEFAULT_LIMITS,
         start: str = "now",
         duration: float | None = None,
+        valves: tuple[Any, ...] | None = None,
     ) -> None:
+        """``valves``: ValveParams per channel instead of the scenario's presets (tolerance studies)."""
         if start not in START_MODES:
             raise ConfigError(f"start {start!r}: choose 'ecu' (when the ECU is on the bus) or 'now'")
         if duration is not None and not (math.isfinite(duration) and duration > 0):
             raise ConfigError(f"duration {duration} must be a positive number of seconds")
-        plant = build_plant(sc) if substeps is None else build_plant(sc, substeps)
+        plant = build_plant(sc, 8 if substeps is None else substeps, valves)
         n = plant.n
         if n > 4:
             raise ConfigError(f"scenario {sc.name!r} has {n} channels; the DBC carries at most 4")

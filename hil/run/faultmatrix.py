@@ -43,7 +43,7 @@ PLANT_TICK_MS = 1.0
 
 _E2E_ANOMALY = frozenset({"REPEATED", "OKSOMELOST", "WRONGSEQUENCE", "ERROR", "NONEWDATA"})
 _ALARMS = _E2E_ANOMALY | {"VALID->INVALID", "INIT->INVALID", "TIMEOUT", "SAFE", "IMPLAUSIBLE", "CHANNEL_OFF",
-                          "UNKNOWN_ID", "ERROR_FRAME"}
+                          "UNKNOWN_ID", "ERROR_FRAME", "SENSOR_FAULT"}
 _DAMAGING = frozenset({"dropped", "mutated"})  # the intact frame never reaches the bus
 
 
@@ -76,6 +76,16 @@ _LOSS_PLANT = frozenset({"TIMEOUT"})
 _LOSS_ECU = frozenset({"SAFE"})
 _DEENERGISE_BOUND = 3 * ECU_PERIOD_MS + PLANT_TICK_MS
 _ZERO_BOUND = 3 * ECU_PERIOD_MS
+
+
+_SENSOR = frozenset({"SENSOR_FAULT"})
+
+
+def _sensor_case(name: str, kind: str, channel: int, horizon_s: float, **kw: Any) -> Case:
+    """A sensor fault from 1.003 s to the end of the run: found by the monitors, channel 1 at 0 mA."""
+    where = "master sensor" if channel == 0 else f"wheel sensor {channel}"
+    return Case(name, (Fault(kind=kind, at=1.003, channel=channel, **kw),), "ecu", _SENSOR, where,
+                reaction="zero_current", horizon_s=horizon_s)
 
 
 def _cases() -> list[Case]:
@@ -126,19 +136,27 @@ def _cases() -> list[Case]:
              "ecu", _LOSS_ECU, "ecu", reaction="zero_current", bound_ms=_ZERO_BOUND),
         Case("sensor bias +2 MPa on wheel 1", (Fault(kind="sensor_bias", at=1.003, channel=1, value=2.0,
                                                      duration=0.3),),
-             "ecu", frozenset({"CHANNEL_OFF"}), "channel 1", protected=False, reaction="zero_current",
-             note="plausibility: wheel above master + 0.5 MPa"),
+             "ecu", _SENSOR | {"CHANNEL_OFF"}, "", reaction="zero_current",
+             note="plausibility: wheel above master + 0.5 MPa; the jump monitor too"),
         Case("sensor drift +10 MPa/s on wheel 1", (Fault(kind="sensor_drift", at=1.003, channel=1, rate=10.0,
                                                          duration=0.3),),
-             "ecu", frozenset({"CHANNEL_OFF"}), "channel 1", protected=False, reaction="zero_current",
-             horizon_s=0.3, note="caught once the drift passes the plausibility margin"),
+             "ecu", _SENSOR | {"CHANNEL_OFF"}, "", reaction="zero_current", horizon_s=0.3),
         Case("sensor noise 0.3 MPa rms on wheel 1", (Fault(kind="sensor_noise", at=1.003, channel=1, sigma=0.3,
                                                            duration=0.3),),
-             "ecu", frozenset({"CHANNEL_OFF"}), "channel 1", protected=False, horizon_s=0.3,
-             note="only excursions beyond the plausibility margin are caught"),
-        Case("sensor stuck on wheel 1", (Fault(kind="sensor_stuck", at=1.003, channel=1, duration=0.3),),
-             "ecu", frozenset({"CHANNEL_OFF"}), "channel 1", protected=False, horizon_s=0.3,
-             note="a stuck reading stays plausible: no redundant sensor to compare with"),
+             "ecu", _SENSOR | {"CHANNEL_OFF"}, "", protected=False, horizon_s=0.3,
+             note="noise is not a fault class the monitors promise to catch"),
+        # the model-based monitors (ecu.monitor): plausible readings that the valve's and the wheel cylinder's
+        # model contradict; each must be found (SENSOR_FAULT naming the sensor) and the channel put at 0 mA
+        _sensor_case("sensor stuck on wheel 1", "sensor_stuck", 1, 0.6),
+        _sensor_case("sensor bias +0.3 MPa on wheel 1", "sensor_bias", 1, 0.1, value=0.3),
+        _sensor_case("sensor bias -0.3 MPa on wheel 1", "sensor_bias", 1, 0.1, value=-0.3),
+        _sensor_case("sensor bias +0.4 MPa on wheel 1", "sensor_bias", 1, 0.1, value=0.4),
+        _sensor_case("sensor bias -0.5 MPa on wheel 1", "sensor_bias", 1, 0.1, value=-0.5),
+        _sensor_case("sensor drift +0.5 MPa/s on wheel 1", "sensor_drift", 1, 0.9, rate=0.5),
+        _sensor_case("sensor drift -0.5 MPa/s on wheel 1", "sensor_drift", 1, 0.9, rate=-0.5),
+        _sensor_case("master sensor stuck", "sensor_stuck", 0, 0.6),
+        _sensor_case("master sensor bias +0.3 MPa", "sensor_bias", 0, 0.6, value=0.3),
+        _sensor_case("master sensor bias -0.3 MPa", "sensor_bias", 0, 0.6, value=-0.3),
     ]
 
 

@@ -146,8 +146,8 @@ def run_lockstep(
 
 
 def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[str, float] | None = None,
-                 dbc: str | os.PathLike[str] | None = None, ecu_options: dict[str, Any] | None = None
-                 ) -> dict[str, Any]:
+                 dbc: str | os.PathLike[str] | None = None, ecu_options: dict[str, Any] | None = None,
+                 valves: tuple[Any, ...] | None = None) -> dict[str, Any]:
     """The scenario through the CAN nodes in lockstep (in memory, no log), judged with the 100 Hz metric of
     :meth:`hil.sim.lockstep.RunResult.rmse`: at every ECU step of the running scenario after its first (the
     rig's standstill before it is left out), the wheel pressure the ECU measured (decoded from PlantPressures,
@@ -166,7 +166,7 @@ def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[
     codec = Codec(load_database(dbc))
     sched = Schedule.from_codec(codec)
     hub = SimHub()
-    plant = PlantNode(hub.bus(), codec, sc)
+    plant = PlantNode(hub.bus(), codec, sc, valves=valves)
     ecu = EcuNode(hub.bus(), codec, sc.channels, controller, table=table, params=params, **(ecu_options or {}))
     n = sc.channels
     sq_can = [0.0] * n
@@ -203,7 +203,8 @@ def can_tracking(sc: Scenario, controller: str, table: Any = None, params: dict[
             "rmse_MPa_frames": sum(frame_by) / n,
             "rmse_true_MPa_can": sum(true_by) / n, "rmse_true_MPa_can_by_channel": true_by, "steps": count[0],
             "safe_entries": ecu.stats["safe_entries"], "sensor_zero": ecu.zero.report(),
-            "components": _components(ecu)}
+            "components": _components(ecu), "monitor": ecu.safety()["monitor"],
+            "sensor_faults": [list(e) for e in ecu.events if e[1] == "SENSOR_FAULT"]}
 
 
 def _components(ecu: Any) -> list[dict[str, float]]:

@@ -130,6 +130,10 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         degraded.append(f"the ECU refused the zero of the {which} sensor(s) at the standstill (beyond "
                         f"+-{zero.get('limit_MPa', 0.02):g} MPa, offsets {zero.get('offsets_MPa')} MPa): "
                         "those channels were held off")
+    found = ((entry.get("nodes", {}).get("ecu", {}).get("safety", {}).get("monitor") or {}).get("found") or [])
+    if found:  # the model-based monitors (ecu.monitor) found a sensor fault: its channel(s) were held off
+        degraded.append("the ECU found sensor fault(s) " + ", ".join(found) + " (class:sensor, 0 the master) and "
+                        "held their channels off")
     for problem in entry.get("log_problems", []) or []:
         degraded.append(f"log: {problem}")
     if entry.get("report_problem"):

@@ -12,12 +12,13 @@ from typing import Any
 
 import numpy as np
 
+from core.errors import ConfigError
 from ecu import ECU_PERIOD, SAFE_COMMAND, Measurement, make_controller
 from ecu.calibration import CalibrationTable
 from hil.sim.kernel import Schedule, simulate
 from hil.sim.scenario import Scenario
 from plant.model import Plant
-from plant.params import PlantConfig, valve_preset
+from plant.params import PlantConfig, ValveParams, valve_preset
 from plant.profiles import Profile
 
 ECU_EVERY = round(ECU_PERIOD / PlantConfig.tick)  #: plant ticks per ECU period
@@ -70,9 +71,12 @@ class RunResult:
         return float(np.mean(self.rmse_by_channel(t0, measured, rate)))
 
 
-def build_plant(sc: Scenario, substeps: int = 8) -> Plant:
+def build_plant(sc: Scenario, substeps: int = 8, valves: tuple[ValveParams, ...] | None = None) -> Plant:
+    """The scenario's plant; ``valves`` replace its presets (one per channel) when given."""
+    if valves is not None and len(valves) != len(sc.valves):
+        raise ConfigError(f"{len(valves)} valves for a scenario of {len(sc.valves)} channels")
     cfg = PlantConfig(
-        valves=tuple(valve_preset(v) for v in sc.valves),
+        valves=tuple(valves) if valves is not None else tuple(valve_preset(v) for v in sc.valves),
         temperature_C=sc.temperature_C,
         seed=sc.seed,
         substeps=substeps,
