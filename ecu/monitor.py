@@ -414,7 +414,10 @@ class SensorMonitor:
         elif (self._hi[ch] if bad > 0 else self._lo[ch]) >= p.persist:
             r, thr, i = (r_hi, thr_hi, i_hi) if bad > 0 else (r_lo, thr_lo, i_lo)
             what = "more than the energised valve holds" if bad > 0 else "less than the valve needs to pass flow"
-            self._pending.append(("drift", ch + 1, "line",
+            # a reading that did not move at all over the window, where the model says it must: stuck
+            moved = max(pws) - min(pws)
+            kind = "stuck" if moved <= max(self._quantum[ch + 1], 1.0) else "drift"
+            self._pending.append((kind, ch + 1, "line",
                                   f"drop {drop:.3f} MPa at {i * 1e3:.1f} mA, {r:+.3f} MPa from eq (21)'s line "
                                   f"(threshold {thr:.3f}): {what}", r))
         steady = i_hi - i_lo <= p.steady_mA * 1e-3

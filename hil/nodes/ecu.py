@@ -393,6 +393,8 @@ class EcuNode(Node):
         self._send_frames(t_s)
         self.faults_seen |= self.faults
         self.send_soak(t_s)
+        if self.diag is not None:
+            self.diag.step(t_s)
         self.steps += 1
 
     # -- what the diagnostics (hil.nodes.diag) read and change
@@ -463,8 +465,10 @@ class EcuNode(Node):
         for ch in range(self.n):
             c = self.commands[ch]
             currents.append(0.0 if int(c.mode) == 0 else c.current if int(c.mode) == 1 else None)
+            # a valve the plant de-energised for a command timeout does not carry the current the ECU commanded
             active.append(self.state == STATE_RUN and self._was_run and not self._ch_off[ch]
-                          and not self._zero_bad[ch] and not self._diag_bad[ch])
+                          and not self._zero_bad[ch] and not self._diag_bad[ch]
+                          and not self.plant_flags.get(f"CommandTimeout{ch + 1}", 0))
         self._was_run = self.state == STATE_RUN
         for f in mon.step(t_s, currents, active):
             channels = range(self.n) if f.sensor == 0 else [f.sensor - 1]

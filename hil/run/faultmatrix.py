@@ -25,6 +25,7 @@ loss) and alarms outside the injections are reported, not failed: they are the n
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -375,9 +376,11 @@ def judge(case: Case, run_dir: Path, log: Any, realtime: bool = False) -> dict[s
             back = [r["t"] for r in recs if r.get("action") != "killed"]
             t_last = max(back) if back else t_last
         hi = t_last + case.horizon_s
-        if kind in ("sensor_bias", "sensor_drift", "sensor_noise", "sensor_stuck"):
-            hi = t_last + case.horizon_s
-        windows.append((t_first, hi))
+        if kind in ("sensor_bias", "sensor_drift", "sensor_noise", "sensor_stuck") \
+                and not any(r.get("action") == "ended" for r in recs):
+            windows.append((t_first, math.inf))  # the sensor stays faulty to the end: so do its consequences
+        else:
+            windows.append((t_first, hi))
         hit = [e for e in events if e["node"] == case.detector and e["what"] in case.detect
                and t_first - 1e-9 <= e["t"] <= hi and (not case.where or e["where"] == case.where)]
         if hit:

@@ -1,0 +1,257 @@
+"""The ECU's diagnostics from the outside: udsoncan's client over can-isotp, on the bus the ECU already uses.
+
+In lockstep (:mod:`hil.run.diaglink`: the rig and the ECU node in simulated time, a tester node on their bus,
+every answer the same on every run) and against real processes on the local bus (broker, plant with a sensor
+fault, ECU, each its own `hil` command; the tester is this test process). Judged by what udsoncan decodes:
+identification, DTCs and their ISO status bits before and after a stuck wheel-1 sensor, the freeze frame, the
+clear and what it gives back, NRCs, sessions and S3, writes, ECUReset, the calibration routine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import can
+import isotp
+import pytest
+import udsoncan
+from udsoncan.client import Client
+from udsoncan.connections import PythonIsoTpConnection
+from udsoncan.exceptions import NegativeResponseException
+
+from ecu.dtc import lookup
+from hil.run.diaglink import LockstepIsoTpConnection, LockstepRig, client_config
+from hil.run.faults import Fault, FaultSchedule
+from hil.scenarios import scenario
+
+STUCK1 = lookup("wheel1_stuck").code
+TF, TFTOC, PDTC, CDTC, TNCSLC, TFSLC, TNCTOC = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x40
+FAILED_MASK = TF | TFTOC | PDTC | CDTC | TFSLC
+
+
+def stuck_rig(at: float = 1.003) -> LockstepRig:
+    return LockstepRig(scenario("tracking"), "smc-lpd", faults=FaultSchedule.of(Fault(kind="sensor_stuck", at=at,
+                                                                                          channel=1)))
+
+
+@pytest.fixture
+def rig() -> Iterator[LockstepRig]:
+    r = stuck_rig()
+    yield r
+    r.close()
+
+
+def client(rig: LockstepRig, functional: bool = False) -> Client:
+    return Client(LockstepIsoTpConnection(rig, functional=functional), config=client_config())
+
+
+def failed(c: Client) -> dict[int, int]:
+    return {d.id: d.status.get_byte_as_int() for d in c.get_dtc_by_status_mask(FAILED_MASK).service_data.dtcs}
+
+
+def test_identification_and_live_values(rig: LockstepRig) -> None:
+    rig.advance(0.8)
+    with client(rig) as c:
+        values = c.read_data_by_identifier([0xF187, 0xF18C, 0xF195]).service_data.values
+        assert values == {0xF187: "BHIL-ECU-0001   ", 0xF18C: "EMU-000000000001", 0xF195: "brake-hil 0.1.0 "}
+        live = c.read_data_by_identifier([0x0101, 0x0102, 0x0110, 0x0111]).service_data.values
+        ecu = rig.ecu
+        # the ECU's own readings, to the DID's 1 kPa plus what the pressures moved (at most 1 MPa/s) in the
+        # one period between the answer's first frame and its last
+        assert live[0x0101]["MasterPressure"] == pytest.approx(ecu.pm / 1e6, abs=0.012)
+        for ch in range(3):
+            assert live[0x0102][f"WheelPressure{ch + 1}"] == pytest.approx(ecu.pw[ch] / 1e6, abs=0.012)
+        assert live[0x0102]["WheelPressure4"] is None  # a three-channel ECU: not available
+        assert live[0x0110]["ActiveController"] == 4 and live[0x0111]["EcuState"] == 1  # smc-lpd, run
+        zeros = c.read_data_by_identifier(0x0120).service_data.values[0x0120]
+        learnt = rig.ecu.zero.offsets
+        assert [zeros[k] for k in ("master", "wheel1", "wheel2", "wheel3")] == pytest.approx(
+            [o / 1e6 for o in learnt], abs=0.00006)
+        cal = c.read_data_by_identifier(0x0201).service_data.values[0x0201]
+        assert cal["slope"] == pytest.approx(ecu.tables[0].slope_mA_per_MPa, rel=1e-6)
+
+
+def test_dtc_before_and_after_a_stuck_wheel_sensor_then_clear(rig: LockstepRig) -> None:
+    rig.advance(0.9)
+    with client(rig) as c:
+        assert failed(c) == {}  # healthy so far: nothing failed since the (power-on) clear
+        rig.advance(1.0)  # the wheel-1 sensor is stuck from 1.003 s
+        statuses = failed(c)
+        assert set(statuses) == {STUCK1}, {hex(k): hex(v) for k, v in statuses.items()}
+        assert statuses[STUCK1] & (TF | TFTOC | PDTC | CDTC | TFSLC) == TF | TFTOC | PDTC | CDTC | TFSLC
+        assert rig.ecu.faults & 64 and rig.ecu.commands[0].current == 0.0  # bit 6; channel 1 off
+        ident = c.get_dtc_snapshot_identification().service_data.dtcs
+        assert [(d.id, d.snapshots) for d in ident] == [(STUCK1, [1])]
+        (dtc,) = c.get_dtc_snapshot_by_dtc_number(STUCK1, record_number=1).service_data.dtcs
+        frame = {s.did: s.data for s in dtc.snapshots}
+        found = next(e for e in rig.ecu.events if e[1] == "SENSOR_FAULT")
+        # frozen at the first failure: the monitors' finding plus the DTC debounce (5 periods)
+        assert found[0] < frame[0x0100]["time"] / 1000.0 <= found[0] + 0.06
+        assert 0.3 < frame[0x0101]["MasterPressure"] < 2.0  # the master was rising through ~1.2 MPa then
+        stuck_at = next(r["reading"] for r in rig.injections.records if r.get("action") == "started")
+        # held where it stuck (less the zero the ECU learnt, within the sensor's +-5 kPa offset)
+        assert frame[0x0102]["WheelPressure1"] == pytest.approx(stuck_at, abs=0.006)
+        assert frame[0x0104]["AmbientTemperature"] == pytest.approx(20.0, abs=0.1)
+        c.clear_dtc(0xFFFFFF)
+        assert failed(c) == {}
+        rig.advance(0.011)
+        assert not rig.ecu.faults & 64  # the channel is given back (EcuFaults of the next period)...
+        rig.advance(0.5)
+        assert set(failed(c)) == {STUCK1}  # ... and the fault, still there, found again
+
+
+def test_negative_responses(rig: LockstepRig) -> None:
+    rig.advance(0.5)
+    config = client_config()
+    config["data_identifiers"][0x9999] = udsoncan.DidCodec(">B")  # the client knows it, the ECU does not
+    with Client(LockstepIsoTpConnection(rig), config=config) as c:
+        with pytest.raises(NegativeResponseException) as e:
+            c.read_data_by_identifier(0x9999)
+        assert e.value.response.code == 0x31  # requestOutOfRange
+        with pytest.raises(NegativeResponseException) as e:
+            c.write_data_by_identifier(0x0210, {"lam": 4.0})  # a gain, in the default session
+        assert e.value.response.code == 0x7F  # serviceNotSupportedInActiveSession
+        with pytest.raises(NegativeResponseException) as e:
+            c.start_routine(0x0301)
+        assert e.value.response.code == 0x7E  # subFunctionNotSupportedInActiveSession
+        conn = c.conn
+        conn.send(bytes([0x85, 0x01]))  # ControlDTCSetting: not offered
+        assert conn.wait_frame(timeout=0.1) == bytes([0x7F, 0x85, 0x11])
+        conn.send(bytes([0x22, 0xF1]))  # a DID cut short
+        assert conn.wait_frame(timeout=0.1) == bytes([0x7F, 0x22, 0x13])
+
+
+def test_functional_requests_answer_and_suppress_nrcs(rig: LockstepRig) -> None:
+    rig.advance(0.5)
+    conn = LockstepIsoTpConnection(rig, functional=True).open()
+    conn.send(bytes([0x3E, 0x00]))
+    assert conn.wait_frame(timeout=0.1) == bytes([0x7E, 0x00])  # TesterPresent to 0x7DF, answered on 0x748
+    conn.send(bytes([0x22, 0x99, 0x99]))
+    assert conn.wait_frame(timeout=0.2) is None  # NRC 0x31 to a functional request: not sent
+
+
+def test_extended_session_writes_and_s3(rig: LockstepRig) -> None:
+    rig.advance(0.5)
+    with client(rig) as c:
+        c.change_session(3)
+        c.write_data_by_identifier(0x0210, {"lam": 4.0})
+        assert all(law.params["lam"] == 4.0 for law in rig.ecu.ctrls)
+        c.write_data_by_identifier(0x0202, {"slope": 45.0, "offset": 80.0})
+        assert rig.ecu.tables[1].slope_mA_per_MPa == pytest.approx(45.0, rel=1e-6)
+        assert rig.ecu.tables[1].offset == pytest.approx(0.080, rel=1e-6)
+        with pytest.raises(NegativeResponseException) as e:
+            c.write_data_by_identifier(0x0202, {"slope": -1.0, "offset": 80.0})
+        assert e.value.response.code == 0x31
+        assert c.read_data_by_identifier(0xF186).service_data.values[0xF186]["session"] == 3
+        rig.advance(5.1)  # no request for longer than S3 (5 s): back to the default session
+        assert c.read_data_by_identifier(0xF186).service_data.values[0xF186]["session"] == 1
+        with pytest.raises(NegativeResponseException):
+            c.write_data_by_identifier(0x0210, {"lam": 3.0})
+
+
+def test_ecu_reset_starts_again_and_keeps_the_fault_memory(rig: LockstepRig) -> None:
+    rig.advance(1.9)
+    with client(rig) as c:
+        assert STUCK1 in failed(c)
+        c.ecu_reset(1)
+        events = [e for e in rig.ecu.events if e[1] == "RESET"]
+        assert events and "ECUReset" in events[-1][3]
+        rig.advance(0.05)
+        statuses = failed(c)
+        # a new operation cycle: testFailedThisOperationCycle cleared until the monitor fails again; confirmed kept
+        assert statuses[STUCK1] & CDTC and statuses[STUCK1] & TFSLC
+        assert c.read_data_by_identifier(0x0111).service_data.values[0x0111]["EcuState"] in (0, 1)
+
+
+def test_the_calibration_routine_from_a_tester() -> None:
+    rig = LockstepRig(scenario("calibration"), "ol-lpd")
+    try:
+        rig.advance(0.3)
+        with client(rig) as c:
+            c.change_session(3)
+            c.start_routine(0x0301)
+            for _ in range(60):  # up to 30 s of the sweep, the session kept alive
+                rig.advance(0.5)
+                c.tester_present()
+                res = c.get_routine_result(0x0301).service_data.routine_status_record
+                if res[0] != 1:  # no longer running
+                    break
+            assert res[0] == 2, f"routine state {res[0]}: {[e for e in rig.ecu.events if e[1] == 'CALIBRATION']}"
+            import struct
+
+            lines = struct.unpack(">8f", res[1:33])
+            # eq (21) of valve 1: 43.52 mA/MPa + 85.63 mA (docs/model.md); hil calibrate measures 43.46 + 85.79
+            assert lines[0] == pytest.approx(43.5, rel=0.01) and lines[1] == pytest.approx(85.7, abs=1.0)
+            assert all(math.isnan(v) for v in lines[2:])  # a one-channel rig
+            assert rig.ecu.tables[0].slope_mA_per_MPa == pytest.approx(lines[0], rel=1e-5)
+    finally:
+        rig.close()
+
+
+# --- real processes ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_udsoncan_against_real_processes_on_the_local_bus(tmp_path: Path) -> None:
+    from test_separation import Parts
+
+    faults = tmp_path / "stuck.toml"
+    faults.write_text('[[fault]]\nkind = "sensor_stuck"\nat = 1.5\nchannel = 1\n')
+    parts = Parts(tmp_path)
+    try:
+        ch = parts.bus()
+        bus = ["--bus", "local", "-c", ch]
+        parts.start("plant", "plant", *bus, "--scenario", "tracking", "--duration", "20", "--faults", str(faults))
+        parts.start("ecu", "ecu", *bus, "--channels", "3")
+        with can.Bus(interface="hil-local", channel=ch) as tester:
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline:  # the ECU is up when its EcuStatusA is on the bus
+                msg = tester.recv(0.5)
+                if msg is not None and msg.arbitration_id == 0x210:
+                    break
+            else:
+                pytest.fail(f"no EcuStatusA within 20 s: {parts.err('ecu')}")
+            stack = isotp.CanStack(tester, address=isotp.Address(isotp.AddressingMode.Normal_11bits, txid=0x740,
+                                                                 rxid=0x748),
+                                   params={"tx_data_length": 8, "tx_data_min_length": 8, "tx_padding": 0xAA})
+            with Client(PythonIsoTpConnection(stack), config=client_config()) as c:
+                version = c.read_data_by_identifier(0xF195).service_data.values[0xF195]
+                assert version.strip() == "brake-hil 0.1.0"
+                before = failed(c)
+                deadline = time.monotonic() + 8.0
+                after: dict[int, Any] = {}
+                while time.monotonic() < deadline:
+                    after = failed(c)
+                    if STUCK1 in after and after[STUCK1] & CDTC:
+                        break
+                    time.sleep(0.2)
+                assert STUCK1 in after and after[STUCK1] & CDTC, (before, after, parts.err("ecu"))
+                (dtc,) = c.get_dtc_snapshot_by_dtc_number(STUCK1, record_number=1).service_data.dtcs
+                frame = {s.did: s.data for s in dtc.snapshots}
+                assert frame[0x0102]["WheelPressure1"] > 0.3
+                with pytest.raises(NegativeResponseException) as e:
+                    c.write_data_by_identifier(0x0210, {"lam": 4.0})
+                assert e.value.response.code == 0x7F
+                c.clear_dtc(0xFFFFFF)
+                assert STUCK1 not in failed(c)
+        assert before == {}
+        for name in ("ecu", "plant"):
+            assert parts.procs[name].poll() is None, f"{name} died: {parts.err(name)}"
+        rc, _ = parts.stop("ecu")
+        assert rc == 0, parts.err("ecu")
+        assert "Traceback" not in parts.err("ecu") + parts.err("plant")
+    finally:
+        parts.close()
+
+
+def test_udsoncan_sees_the_status_availability_mask(rig: LockstepRig) -> None:
+    rig.advance(0.2)
+    with client(rig) as c:
+        resp = c.get_number_of_dtc_by_status_mask(0xFF)
+        assert resp.service_data.status_availability.get_byte_as_int() == 0x7F
+        assert resp.service_data.dtc_format == udsoncan.Dtc.Format.ISO14229_1
