@@ -58,9 +58,11 @@ class TableCodec(udsoncan.DidCodec):  # type: ignore[misc]
 
 def client_config(request_timeout: float = 2.0) -> dict[str, Any]:
     """A udsoncan client configuration that knows every DID of this ECU (:data:`ecu.uds.DIDS`)."""
+    from udsoncan.configs import default_client_config
+
     from ecu.uds import DIDS
 
-    config = dict(udsoncan.configs.default_client_config)
+    config = dict(default_client_config)
     config["data_identifiers"] = {d.did: udsoncan.AsciiCodec(d.ascii) if d.ascii else TableCodec(d) for d in DIDS}
     config["request_timeout"] = request_timeout
     return config
