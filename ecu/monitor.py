@@ -416,7 +416,7 @@ class SensorMonitor:
             what = "more than the energised valve holds" if bad > 0 else "less than the valve needs to pass flow"
             # a reading that did not move at all over the window, where the model says it must: stuck
             moved = max(pws) - min(pws)
-            kind = "stuck" if moved <= max(self._quantum[ch + 1], 1.0) else "drift"
+            kind = "stuck" if moved <= 1e-6 else "drift"
             self._pending.append((kind, ch + 1, "line",
                                   f"drop {drop:.3f} MPa at {i * 1e3:.1f} mA, {r:+.3f} MPa from eq (21)'s line "
                                   f"(threshold {thr:.3f}): {what}", r))

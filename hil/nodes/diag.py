@@ -80,6 +80,7 @@ class EcuDiagnostics:
         for fid in self._queues:
             node.raw_handlers[fid] = self._rx
         self._reset_kind: int | None = None
+        self._found_snap: dict[tuple[str, int], dict[str, float]] = {}
         self.calibration: Any = None  # the CalibrateNode while the routine runs
         self._routine = RoutineStatus(RoutineState.NOT_STARTED)
         self.requests = 0
@@ -149,11 +150,20 @@ class EcuDiagnostics:
                 mgr.report(DtcKey(FaultClass.IMPLAUSIBLE, ch + 1), node.channel_bad_now(ch), t, snap)
         mon = node.monitor
         if mon is not None:
+            # a finding holds its channel off at once: the freeze frame shows the period it was found in (the
+            # current still on), not the one the DTC's debounce ends in
+            for key in mon.found:
+                self._found_snap.setdefault(key, snap)
+            for key in list(self._found_snap):
+                if key not in mon.found:
+                    del self._found_snap[key]
             seen = set(mon.results)
             for (cls, sensor), failed in mon.results.items():
-                mgr.report(DtcKey(FaultClass(cls), sensor), failed or (cls, sensor) in mon.found, t, snap)
+                found = (cls, sensor) in mon.found
+                mgr.report(DtcKey(FaultClass(cls), sensor), failed or found, t,
+                           self._found_snap.get((cls, sensor), snap))
             for cls, sensor in mon.found - seen:
-                mgr.report(DtcKey(FaultClass(cls), sensor), True, t, snap)
+                mgr.report(DtcKey(FaultClass(cls), sensor), True, t, self._found_snap[(cls, sensor)])
         z = node.zero
         if z.state == "learnt":
             for j, bad in enumerate(z.refused):
