@@ -56,6 +56,11 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--zero-window", type=float, default=0.2, metavar="S",
                    help="seconds of PlantPressures at the rig's standstill from which each sensor's zero is learnt "
                         "(default 0.2; 0: no zero learning)")
+    p.add_argument("--no-monitors", action="store_true",
+                   help="hil ecu: turn the model-based sensor monitors off (docs/diagnostics.md), e.g. for a rig "
+                        "whose valves do not follow eq (21); the range checks and the DTCs stay")
+    p.add_argument("--no-diagnostics", action="store_true",
+                   help="hil ecu: no UDS server and no DTCs (the ECU then ignores 0x740/0x7DF)")
     p.add_argument("--no-fifo", action="store_true", help="do not ask for SCHED_FIFO (same as HIL_NO_FIFO=1)")
     p.add_argument("--lockstep", action="store_true",
                    help="simulated time, paced by `hil plant --lockstep`'s sync frames; ends with the rig's run")
@@ -120,8 +125,8 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
                     f"{', starts when the ECU is on the bus' if args.start == 'ecu' else ''})")
         else:
             node = EcuNode(bus, codec, args.channels, controllers[0], table=table, table_source=table_source,
-                           zero_window_s=args.zero_window,
-                           params=params)
+                           zero_window_s=args.zero_window, monitor=not args.no_monitors,
+                           diagnostics=not args.no_diagnostics, params=params)
             period = Schedule.from_codec(codec).ecu_period
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
         node.epoch = time.time()
@@ -223,7 +228,8 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                 assert ecu is not None
                 controller, table, params = ecu
                 node = EcuNode(nbus, codec, args.channels, controller, table=table, params=params,
-                               zero_window_s=args.zero_window)
+                               zero_window_s=args.zero_window, monitor=not args.no_monitors,
+                               diagnostics=not args.no_diagnostics)
                 print(f"ecu (lockstep): {controller}, {args.channels} channel(s); waits for `hil plant "
                       f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
                 count = {"steps": ecu_lockstep(link, lambda j, t: node.step(t), sched.every)}
