@@ -24,6 +24,7 @@ COMMANDS = {
     "run": "run", "plant": "node", "ecu": "node", "record": "record", "bus": "bus", "vcan": "bus",
     "check-log": "check_log", "faults": "faults", "soak": "soak", "calibrate": "calibrate", "paper": "paper",
     "bench": "bench", "campaign": "campaign", "guest": "guest", "export": "export",
+    "diag": "diag",
 }
 
 
