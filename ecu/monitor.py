@@ -40,10 +40,12 @@ ECU period, and report a test result per (monitor, sensor) that the DTC layer de
     ``line_MPa`` plus three standard deviations of the line's prediction, so it is wide until the line is
     learnt and narrows to about 0.2 MPa. Held for ``persist`` periods: drift.
 
-The master sensor: a master fault shifts every channel's drop by the same amount. When the ``open`` or
-``line`` residuals of two or more channels violate with one sign in the same period and none of them
-passes, the master sensor is blamed (channel 0), not the wheels. A frozen master reading is caught by
-``frozen`` as for the wheels.
+The master sensor: a master fault shifts every channel's drop by the same amount. Each channel's newest
+informative ``open`` or ``line`` residual of the last 0.5 s takes part in a vote: when two or more channels
+lean the same way (at least half their threshold each, one past it) by shifts within a factor of two of each
+other, for ``persist`` periods, the master sensor is blamed (sensor 0), not the wheels; a wheel is blamed only
+while no other channel leans its way by half its shift. A frozen master reading is caught by ``frozen`` as for
+the wheels.
 
 Only channels under control (the ECU in run, the channel on) and current-mode commands are tested; the
 monitor is told the current that was applied over the period just past. Pure: no clock, no I/O; SI inside
@@ -454,8 +456,11 @@ class SensorMonitor:
         pending, self._pending = self._pending, []
         recent = [x if x is not None and t - x[2] <= self.LEAN_AGE_S else None for x in self._lean]
         told = [x[0] for x in recent if x is not None]
+        shifts = [abs(x[1]) for x in recent if x is not None]
+        # a master fault shifts every channel's drop by the same amount: the channels must agree in sign and,
+        # within a factor of two, in size (one wheel far out while the others lean a little is that wheel)
         master_like = len(told) >= 2 and (all(v >= 0.5 for v in told) or all(v <= -0.5 for v in told)) \
-            and any(abs(v) >= 1.0 for v in told)
+            and any(abs(v) >= 1.0 for v in told) and min(shifts) >= 0.5 * max(shifts)
         if master_like:
             self._master_bad += 1
             if self._master_bad >= self.p.persist:

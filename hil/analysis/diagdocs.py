@@ -35,7 +35,11 @@ def render(text: str) -> str:
         if not pattern.search(text):
             raise KeyError(f"docs/diagnostics.md has no '<!-- generated: {name} -->' ... '<!-- end: {name} -->'")
         table = makers[name]().rstrip("\n") + "\n"
-        text = pattern.sub(lambda m, t=table: m.group(1) + t + m.group(2), text)
+
+        def put(m: re.Match[str], t: str = table) -> str:
+            return m.group(1) + t + m.group(2)
+
+        text = pattern.sub(put, text)
     return text
 
 
