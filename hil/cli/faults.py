@@ -67,7 +67,8 @@ def cmd_false_alarms(args: argparse.Namespace) -> int:
     os.replace(tmp, out / "false_alarms.json")
     print(f"false alarms of the sensor monitors: {len(runs)} scenario runs ({len(builtin_names())} scenarios x "
           f"{args.seeds} seeds x 2 DBCs x {len(laws)} laws) in {t1 - t0:.0f} s, {len(drawn)} tolerance runs "
-          f"({args.valves} valves x 3 DBC/law pairs) in {t2 - t1:.0f} s: {len(bad)} run(s) with alarms")
+          f"({args.valves} drawn valves, three per run, for each of 3 DBC/law pairs) in {t2 - t1:.0f} s: "
+          f"{len(bad)} run(s) with alarms")
     for r in bad[:20]:
         print("  " + json.dumps({k: r[k] for k in ("scenario", "seed", "dbc", "controller", "sensor_faults")}))
     print(f"wrote {Path(args.out) / 'false_alarms.json'}")
