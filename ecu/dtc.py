@@ -346,6 +346,7 @@ class DtcManager:
         self.debounce = debounce
         self.confirm_time = confirm_time
         self._records = {e.code: DtcRecord(e, limit=debounce.limit) for e in self.catalogue}
+        self._by_ref: dict[DtcRef, DtcRecord] = {}
         self._events: deque[DtcEvent] = deque(maxlen=EVENT_HISTORY)
 
     # --- queries -------------------------------------------------------------------------------------------
@@ -353,7 +354,11 @@ class DtcManager:
         return lookup(ref, self.catalogue)
 
     def record(self, ref: DtcRef) -> DtcRecord:
-        return self._records[self.entry(ref).code]
+        r = self._by_ref.get(ref)
+        if r is None:  # resolved once per reference: a report per DTC and period must stay cheap
+            r = self._records[self.entry(ref).code]
+            self._by_ref[ref] = r
+        return r
 
     def status(self, ref: DtcRef) -> int:
         return self.record(ref).status
@@ -386,6 +391,8 @@ class DtcManager:
         last clear."""
         r = self.record(ref)
         d = self.debounce
+        if not failed and r.counter == -d.limit and not r.status & (TF | TNCSLC | TNCTOC):
+            return  # passed again, nothing left to change (the common case, every period)
         if failed:
             r.counter = min(max(r.counter, 0) + d.step_up, d.limit)
             if r.counter >= d.limit:
@@ -452,6 +459,7 @@ class DtcManager:
             r = self._records[code]
             had = bool(r.status & (TF | TFTOC | PDTC | CDTC | TFSLC)) or r.freeze_frame is not None
             self._records[code] = DtcRecord(r.entry, limit=self.debounce.limit)
+            self._by_ref.clear()  # the references resolve to the new records
             if had:
                 self._event(DtcEventKind.CLEARED, self._records[code], t)
         return len(codes)

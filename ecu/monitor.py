@@ -149,11 +149,14 @@ class SensorMonitor:
     """
 
     def __init__(self, channels: int, tables: list[CalibrationTable | None], period: float,
-                 params: MonitorParams | None = None, frame_quantum_Pa: Sequence[float] = ()) -> None:
+                 params: MonitorParams | None = None, frame_quantum_Pa: Sequence[float] = (),
+                 frame_period: float = 0.001) -> None:
         self.n = channels
         self.p = params or MonitorParams()
         self.period = period
         self.tables = [t or nominal() for t in tables]
+        self._six_frames = 5.5 * frame_period  #: six consecutive frames span at most this [s]
+        self._jump_thr = self.p.jump_MPa * MPA
         #: each sensor's step in the frames [Pa] (master, wheels); 0 where unknown
         self._quantum = [*frame_quantum_Pa, *[0.0] * (1 + channels)][: 1 + channels]
         self.reset()
@@ -219,7 +222,7 @@ class SensorMonitor:
             s = self._sensors[j]
             self._frozen(s, raws[j], still, self._quantum[j])
             if j > 0:
-                self._jump(s, t, v, pm)
+                self._jump(s, t, v)
 
     def _frozen(self, s: _Sensor, v: float, still: bool, quantum: float) -> None:
         p = self.p
@@ -265,31 +268,23 @@ class SensorMonitor:
         if need <= p.frozen_max_frames:
             s.frozen_n = max(10, need)
 
-    def _jump(self, s: _Sensor, t: float, v: float, pm: float) -> None:
+    def _jump(self, s: _Sensor, t: float, v: float) -> None:
         r = s.recent
         r.append((t, v))
         if len(r) < 6:
             return
-        ts = [x for x, _ in r]
-        step = self._frame_step()
-        if step <= 0.0 or ts[-1] - ts[0] > 5.5 * step:  # a frame missing in the six: no judgement
+        (t0, v0), (_, v1), (_, v2), (_, v3), (_, v4), (_, v5) = r
+        if t - t0 > self._six_frames:  # a frame missing in the six: no judgement
             return
-        vs = [y for _, y in r]
-        before = sorted(vs[:3])[1]
-        after = sorted(vs[3:])[1]
-        sb, sa = vs[2] - vs[0], vs[5] - vs[3]  # two-frame slopes either side
+        before = v0 + v1 + v2 - min(v0, v1, v2) - max(v0, v1, v2)  # the medians of three
+        after = v3 + v4 + v5 - min(v3, v4, v5) - max(v3, v4, v5)
+        sb, sa = v2 - v0, v5 - v3  # two-frame slopes either side
         level = after - before
-        thr = self.p.jump_MPa * MPA
+        thr = self._jump_thr
         if level - 1.5 * max(sb, sa, 0.0) > thr:
             s.jump = f"reading jumped up {level / MPA:+.3f} MPa within a sample"
         elif level - 1.5 * min(sb, sa, 0.0) < -thr:
             s.jump = f"reading jumped down {level / MPA:+.3f} MPa within a sample"
-
-    def _frame_step(self) -> float:
-        f = self._frames
-        if len(f) >= 2:
-            return max(f[-1][0] - f[-2][0], 1e-4) if f[-1][0] > f[-2][0] else 0.0
-        return 0.0
 
     # -- per period
 

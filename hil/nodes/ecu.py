@@ -160,7 +160,8 @@ class EcuNode(Node):
                    for sig in ("MasterPressure", *(f"WheelPressure{ch + 1}" for ch in range(n)))]
         #: the model-based sensor monitors (ecu.monitor); None when turned off
         self.monitor = None if monitor is False else SensorMonitor(
-            n, tables, self.period, None if monitor is True else monitor, frame_quantum_Pa=quantum)
+            n, tables, self.period, None if monitor is True else monitor, frame_quantum_Pa=quantum,
+            frame_period=self.cycle_of("PlantPressures"))
         self._diag_bad = [False] * n  # channels held off for a sensor fault the monitors found (latched)
         self._pp = self.receiver("PlantPressures")
         self._dem_rx = self.receiver("BrakePressureDemand")
@@ -213,9 +214,11 @@ class EcuNode(Node):
                 self.master_bad_now = True
                 return False
             any_ok = False
+            corrected = []
             for ch in range(self.n):
                 raw = v[f"WheelPressure{ch + 1}"]
                 pw = zero.correct(ch + 1, raw)
+                corrected.append(pw)
                 problem = plausibility.pressure_problem(pm, pw, self.limits)
                 if problem is None:
                     self.pw[ch] = pw
@@ -231,8 +234,7 @@ class EcuNode(Node):
             if self.monitor is not None:
                 still = self._demand_seen and self.rig_state == 0 and not any(self.demand[: self.n])
                 raws = [v["MasterPressure"], *(v[f"WheelPressure{ch + 1}"] for ch in range(self.n))]
-                self.monitor.feed(self.rx_timestamp, pm, [zero.correct(ch + 1, raws[ch + 1]) for ch in range(self.n)],
-                                  still, raws)
+                self.monitor.feed(self.rx_timestamp, pm, corrected, still, raws)
             if self.fit_frames > 1:
                 self._recent.append((self.rx_timestamp, [pm, *self.pw[: self.n]]))
             return any_ok
