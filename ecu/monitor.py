@@ -33,12 +33,13 @@ ECU period, and report a test result per (monitor, sensor) that the DTC layer de
     Eq (21) per channel, identified while the valve works (Kalman-form least squares of the drop on the
     current, from the table given as prior with the tolerances of a valve of the type and a temperature
     span: ``prior_offset_MPa``, ``prior_slope_frac``) on the samples where it holds (energised, steady
-    current, wheel pressure rising through the valve); a sample that disagrees by more than half the
+    current, wheel pressure rising through the valve); a sample that disagrees by more than a quarter of the
     threshold is not learnt. Two one-sided residual checks, ``r = drop_measured - drop_line(i)``:
     a drop larger than the energised valve can hold (``r > thr``: the valve would open), and, while the
     wheel pressure rises through the valve, a drop smaller than it needs to open (``r < -thr``); ``thr`` is
     ``line_MPa`` plus three standard deviations of the line's prediction, so it is wide until the line is
-    learnt and narrows to about 0.2 MPa. Held for ``persist`` periods: drift.
+    learnt and narrows to about 0.24 MPa. Held for ``persist`` periods: drift (stuck if the reading never
+    moved). The low side is tested only while the wheel rises over the last three periods too (the drop's).
 
 The master sensor: a master fault shifts every channel's drop by the same amount. Each channel's newest
 informative ``open`` or ``line`` residual of the last 0.5 s takes part in a vote: when two or more channels
@@ -94,6 +95,8 @@ class MonitorParams:
     learn_rise_MPa_s: float = 0.3
     learn_drop_MPa: float = 0.1
     persist: int = 5
+    extrapolate_frac: float = 0.3
+    extrapolate_free_mA: float = 50.0
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -106,7 +109,7 @@ class Finding(NamedTuple):
 
     sensor: int
     kind: str  #: one of :data:`CLASSES`
-    monitor: str  #: one of :data:`MONITORS`
+    monitor: str  #: one of :data:`MONITORS`, or "vote" (the master sensor, from the channels' residuals)
     t: float
     detail: str
 
@@ -136,6 +139,8 @@ class _Line:
     b: float
     P: list[list[float]]
     samples: int = 0
+    i_min: float = math.inf  #: the lowest and highest current learnt at [A]
+    i_max: float = -math.inf
 
 
 class SensorMonitor:
@@ -156,6 +161,7 @@ class SensorMonitor:
         self.period = period
         self.tables = [t or nominal() for t in tables]
         self._six_frames = 5.5 * frame_period  #: six consecutive frames span at most this [s]
+        self._frames_per_period = max(1, round(period / frame_period))
         self._jump_thr = self.p.jump_MPa * MPA
         #: each sensor's step in the frames [Pa] (master, wheels); 0 where unknown
         self._quantum = [*frame_quantum_Pa, *[0.0] * (1 + channels)][: 1 + channels]
@@ -178,11 +184,23 @@ class SensorMonitor:
         self._now = 0.0
         #: per channel the newest informative model residual over its threshold, and when
         self._lean: list[tuple[float, float, float] | None] = [None] * self.n
+        self._lean_steady = [True] * self.n
         self.results: dict[tuple[str, int], bool] = {}
         self.found: set[tuple[str, int]] = set()
 
+    def reset_line(self, ch: int, table: CalibrationTable) -> None:
+        """Channel ``ch`` has a new table: its line starts again from it (noise statistics and findings kept)."""
+        self.tables[ch] = table
+        self._lines[ch] = self._prior(table)
+        self._periods[ch].clear()
+
+    def forget(self, kind: str, sensor: int) -> None:
+        """A tester cleared this finding: test it again from scratch."""
+        self.found.discard((kind, sensor))
+
     def forget_history(self) -> None:
         """A gap in the data (safe state, resume): windows start again; learnt lines and noise are kept."""
+        self._held = [0] * self.n
         for s in self._sensors:
             s.recent.clear()
             s.last = None
@@ -314,11 +332,8 @@ class SensorMonitor:
                          f"{s.frozen_n - 1} at 1e-12)")
                 else:
                     ok("stuck", j)
-            if j > 0:
-                if s.jump:
-                    fail("bias", j, "jump", s.jump)
-                elif len(s.recent) == 6:
-                    ok("bias", j)
+            if j > 0 and s.jump:  # (no pass: a jump shows an offset's onset, not its absence)
+                fail("bias", j, "jump", s.jump)
             s.jump, s.frozen = None, False
         if not frames:
             self.results = res
@@ -366,7 +381,7 @@ class SensorMonitor:
         self._open_bad[ch] += 1
         if self._open_bad[ch] >= p.persist:
             moved = max(f[2][ch] for f in frames) - min(f[2][ch] for f in frames)
-            kind = "stuck" if moved <= 2.0 * max(self._quantum[ch + 1], 1.0) and drop > 0 else "bias"
+            kind = "stuck" if moved <= 1e-6 and drop > 0 else "bias"
             self._pending.append((kind, ch + 1, "open", f"valve open ({i * 1e3:.0f} mA) yet the wheel reads "
                                   f"{drop:+.3f} MPa from the master", drop))
         return True
@@ -397,18 +412,38 @@ class SensorMonitor:
         # through it, at the lowest current it needs at least that line's drop
         r_hi, thr_hi = self._residual(line, i_hi, drop)
         r_lo, thr_lo = self._residual(line, i_lo, drop)
+        # the low side holds only while flow rises through the valve *now*: the drop is the last three periods,
+        # so the rise must hold over them too, at their lowest current (after a demand step the wheel rises,
+        # then the valve shuts and the wheel stands: the window's rise is the past, not the drop's moment)
+        recent = (pws[-1] + pws[-2] - pws[-3] - pws[-4]) / (4.0 * self.period) / MPA
+        i_lo = min(cur[-3:])
+        r_lo, thr_lo = self._residual(line, i_lo, drop)
         self._hi[ch] = self._hi[ch] + 1 if r_hi > thr_hi else 0
-        tested_lo = rise > p.rise_MPa_s
+        tested_lo = rise > p.rise_MPa_s and recent > 2.0 * p.rise_MPa_s
+        free = p.extrapolate_free_mA * 1e-3
+        steady_now = max(cur[-3:]) - i_lo <= p.steady_mA * 1e-3
         if tested_lo:
-            self._lo[ch] = self._lo[ch] + 1 if r_lo < -thr_lo else 0
-        if r_hi > 0.0:
+            # while the current climbs (the law shutting the valve after a demand step) the wheel's rise dies
+            # away over a few periods: a violation then counts a quarter, so it must last four times as long
+            self._lo[ch] = self._lo[ch] + (4 if steady_now else 1) if r_lo < -thr_lo else 0
+        else:
+            self._lo[ch] = 0  # consecutive periods only: a shut valve says nothing about the low side
+        # the vote takes residuals only where the line has been learnt (a master fault shows at every
+        # operating point; far beyond the learnt currents eq (21)'s straight line itself is in doubt), and the
+        # low side only at a steady current
+        known = line.samples > 0 and line.i_min - free <= i_lo and i_hi <= line.i_max + free
+        if not known:
+            pass
+        elif r_hi > 0.0:
             self._lean[ch] = (r_hi / thr_hi, r_hi, self._now)
-        elif tested_lo:
+            self._lean_steady[ch] = True
+        elif tested_lo and steady_now:
             self._lean[ch] = (min(r_lo / thr_lo, 0.0), min(r_lo, 0.0), self._now)
+            self._lean_steady[ch] = True
         bad = 1 if r_hi > thr_hi else -1 if (tested_lo and r_lo < -thr_lo) else 0
         if bad == 0:
             ok("drift", ch + 1)
-        elif (self._hi[ch] if bad > 0 else self._lo[ch]) >= p.persist:
+        elif (self._hi[ch] if bad > 0 else self._lo[ch] // 4) >= p.persist:
             r, thr, i = (r_hi, thr_hi, i_hi) if bad > 0 else (r_lo, thr_lo, i_lo)
             what = "more than the energised valve holds" if bad > 0 else "less than the valve needs to pass flow"
             # a reading that did not move at all over the window, where the model says it must: stuck
@@ -425,10 +460,20 @@ class SensorMonitor:
                 self._learn(line, i, drop)
 
     def _residual(self, line: _Line, i: float, drop: float) -> tuple[float, float]:
-        """Measured drop less eq (21)'s line at current ``i`` [MPa], and the threshold there [MPa]."""
+        """Measured drop less eq (21)'s line at current ``i`` [MPa], and the threshold there [MPa].
+
+        More than ``extrapolate_free_mA`` beyond the currents the line was learnt at, the threshold grows by
+        ``extrapolate_frac`` of the drop between there and ``i``: eq (21) is a straight line only near its
+        operating points (measured: a valve driven to hold 5.7 MPa after a master step held 0.8 MPa less than
+        the line learnt at 0.2..1.7 MPa predicted)."""
         P = line.P
         var = P[0][0] + 2.0 * i * P[0][1] + i * i * P[1][1] + self.p.line_noise_MPa ** 2
-        return drop - (line.a + line.b * i), self.p.line_MPa + 3.0 * math.sqrt(var)
+        thr = self.p.line_MPa + 3.0 * math.sqrt(var)
+        if line.samples:
+            beyond = max(line.i_min - i, i - line.i_max, 0.0) - self.p.extrapolate_free_mA * 1e-3
+            beyond = max(beyond, 0.0)
+            thr += self.p.extrapolate_frac * beyond * line.b
+        return drop - (line.a + line.b * i), thr
 
     def _learn(self, line: _Line, i: float, drop: float) -> None:
         P = line.P
@@ -441,9 +486,11 @@ class SensorMonitor:
         line.b += k[1] * e
         line.P = [[P[r][c] - k[r] * Pphi[c] for c in range(2)] for r in range(2)]
         line.samples += 1
+        line.i_min = min(line.i_min, i)
+        line.i_max = max(line.i_max, i)
 
     #: how long a channel's residual counts in the vote after it was last informative [s]
-    LEAN_AGE_S = 0.5
+    LEAN_AGE_S = 0.2
 
     def _master_vote(self, t: float, fail: Any, ok: Any) -> None:
         """Blame the master sensor when every channel that has told anything lately disagrees with it the same
@@ -455,11 +502,16 @@ class SensorMonitor:
         # a master fault shifts every channel's drop by the same amount: the channels must agree in sign and,
         # within a factor of two, in size (one wheel far out while the others lean a little is that wheel)
         master_like = len(told) >= 2 and (all(v >= 0.5 for v in told) or all(v <= -0.5 for v in told)) \
-            and any(abs(v) >= 1.0 for v in told) and min(shifts) >= 0.5 * max(shifts)
+            and any(abs(x[0]) >= 1.0 and x[2] >= t - 1e-9 for x in recent if x is not None) \
+            and min(shifts) >= 0.5 * max(shifts)
         if master_like:
-            self._master_bad += 1
-            if self._master_bad >= self.p.persist:
-                fail("bias", 0, "vote", f"{len(told)} channels disagree with the master sensor the same way "
+            # as for a wheel's low side: leaning at a climbing current counts a quarter
+            steady = all(self._lean_steady[j] for j, x in enumerate(recent) if x is not None)
+            self._master_bad += 4 if steady else 1
+            if self._master_bad >= 4 * self.p.persist:
+                # a master reading that has not changed for ten periods is stuck, else it is offset
+                kind = "stuck" if self._sensors[0].run >= 10 * self._frames_per_period else "bias"
+                fail(kind, 0, "vote", f"{len(told)} channels disagree with the master sensor the same way "
                      f"({'drops too large' if told[0] > 0 else 'drops too small'}: residuals "
                      + ", ".join(f"{v:+.2f}" for v in told) + " x threshold)")
             return
@@ -477,6 +529,7 @@ class SensorMonitor:
                 self._held[sensor - 1] += 1
                 if self._held[sensor - 1] < round(self.LEAN_AGE_S / self.period):
                     continue
+            self._held[sensor - 1] = 0
             fail(kind, sensor, monitor, detail)
 
     def report(self) -> dict[str, Any]:

@@ -68,6 +68,9 @@ def test_sample_log_contents(log: candump.Log) -> None:
         "EcuStatusB": 0,
         "BrakePressureDemand": 0,  # the sample log predates the demand frames
         "BrakePressureDemandNext": 0,
+        "DiagRequest": 0,  # ... and the diagnostic frames
+        "DiagResponse": 0,
+        "DiagFunctionalRequest": 0,
     }
     assert len(log.frames) == 654
     first = log.frames[0]

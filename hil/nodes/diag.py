@@ -33,7 +33,7 @@ import can
 import isotp
 
 from ecu.calibration import CalibrationTable
-from ecu.dtc import DtcEventKind, DtcKey, DtcManager, FaultClass
+from ecu.dtc import DtcEventKind, DtcKey, DtcManager, FaultClass, lookup
 from ecu.uds import Identification, RoutineState, RoutineStatus, UdsServer
 
 __all__ = ["IDENTIFICATION", "EcuDiagnostics"]
@@ -42,8 +42,12 @@ __all__ = ["IDENTIFICATION", "EcuDiagnostics"]
 IDENTIFICATION = Identification(spare_part_number="BHIL-ECU-0001", serial_number="EMU-000000000001",
                                 software_version="brake-hil 0.1.0")
 
-_ISOTP_PARAMS = {"stmin": 0, "blocksize": 0, "tx_data_length": 8, "tx_data_min_length": 8, "tx_padding": 0xAA,
+# block size 32: a tester sends at most 32 consecutive frames before the ECU's next flow control (one per
+# period), so the receive queue stays bounded whatever the request's length (4095 bytes: 586 frames, 19 periods)
+_ISOTP_PARAMS = {"stmin": 0, "blocksize": 32, "tx_data_length": 8, "tx_data_min_length": 8, "tx_padding": 0xAA,
                  "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000, "max_frame_size": 4095}
+RX_QUEUE = 256  #: diagnostic frames kept between two periods, per request ID (block size 32 needs 33)
+ERROR_EVENTS = 20  #: transport errors logged as events; the rest are counted
 _SLOPE_RANGE = (5.0e-9, 500.0e-9)  #: plausible eq (21) slopes [A/Pa] (5..500 mA/MPa)
 _OFFSET_RANGE = (0.0, 1.0)  #: plausible currents at zero drop [A]
 
@@ -69,7 +73,7 @@ class EcuDiagnostics:
         self._ident = identification
         self.server = UdsServer(self, self.dtcs)
         self._queues: dict[int, deque[isotp.CanMessage]] = {
-            self.ids["DiagRequest"]: deque(maxlen=256), self.ids["DiagFunctionalRequest"]: deque(maxlen=256)}
+            self.ids["DiagRequest"]: deque(), self.ids["DiagFunctionalRequest"]: deque()}
         self._tp: dict[bool, isotp.TransportLayerLogic] = {}
         for functional, rx in ((False, "DiagRequest"), (True, "DiagFunctionalRequest")):
             q = self._queues[self.ids[rx]]
@@ -86,12 +90,18 @@ class EcuDiagnostics:
         self.requests = 0
         self.responses = 0
         self.transport_errors = 0
+        self.rx_dropped = 0  #: diagnostic frames dropped: the receive queue was full
+        self.busy_dropped = 0  #: requests dropped: the previous response was still being sent
 
     # -- transport
 
     def _rx(self, msg: can.Message) -> None:
-        self._queues[msg.arbitration_id].append(isotp.CanMessage(
-            arbitration_id=msg.arbitration_id, dlc=msg.dlc, data=bytes(msg.data), extended_id=False))
+        q = self._queues[msg.arbitration_id]
+        if len(q) >= RX_QUEUE:  # a tester ignoring flow control: its frames are counted, not kept
+            self.rx_dropped += 1
+            return
+        q.append(isotp.CanMessage(arbitration_id=msg.arbitration_id, dlc=msg.dlc, data=bytes(msg.data),
+                                  extended_id=False))
 
     def _tx(self, m: isotp.CanMessage) -> None:
         node = self.node
@@ -105,11 +115,16 @@ class EcuDiagnostics:
 
     def _tp_error(self, err: Exception) -> None:
         self.transport_errors += 1
-        self.node.event(self.node.t, "ISOTP_ERROR", "diagnostics", f"{type(err).__name__}: {err}")
+        if self.transport_errors <= ERROR_EVENTS:  # a flood of bad frames must not push the faults out of the log
+            more = " (further transport errors are only counted)" if self.transport_errors == ERROR_EVENTS else ""
+            self.node.event(self.node.t, "ISOTP_ERROR", "diagnostics", f"{type(err).__name__}: {err}{more}")
 
     def step(self, t: float) -> None:
-        """This period's diagnostics: DTC reports, then the requests that arrived, then the S3 timer."""
-        self._report(t)
+        """This period's diagnostics: DTC reports, then the requests that arrived, then the S3 timer. While the
+        calibration routine has the valves, the ECU's monitors do not run, so nothing is reported."""
+        if self.calibration is None:
+            self._report(t)
+        out = self._tp[False]
         for functional in (False, True):
             tp = self._tp[functional]
             tp.process(do_tx=False)
@@ -117,17 +132,26 @@ class EcuDiagnostics:
                 request = tp.recv()
                 if request is None:
                     break
+                if out.transmitting() or not out.tx_queue.empty():
+                    # one request at a time (ISO 14229-1): a tester that does not wait for its answer, or never
+                    # sends the flow control a long answer needs, gets nothing more until that answer is out
+                    self.busy_dropped += 1
+                    continue
                 self.requests += 1
                 response = self.server.handle(bytes(request), t, functional=functional)
                 if response is not None:
-                    self._tp[False].send(response)
+                    out.send(response)
                     self.responses += 1
-        self._tp[False].process(do_rx=False)
+        out.process(do_rx=False)
         self.server.tick(t)
         for e in self.server.drain_events():
             self.node.event(t, "UDS", e.kind, e.text)
         if self._reset_kind is not None:
             kind, self._reset_kind = self._reset_kind, None
+            for tp in self._tp.values():  # the response went out above; nothing from before the reset after it
+                tp.reset()
+            for q in self._queues.values():
+                q.clear()
             self.node.power_on_reset(t, f"ECUReset 0x{kind:02X}")
 
     def _report(self, t: float) -> None:
@@ -172,7 +196,9 @@ class EcuDiagnostics:
         for e in mgr.drain_events():
             node.event(t, "DTC", e.name, f"{e.kind.value} (status 0x{e.status:02X})")
             if e.kind is DtcEventKind.CLEARED:
-                node.forget_faults(t)
+                key = lookup(e.code).key
+                if key.channel is not None:
+                    node.forget_fault(t, key.fault.value, key.channel)
 
     def snapshot(self) -> dict[str, float]:
         """The freeze-frame values of this period (ecu.dtc.SNAPSHOT_SIGNALS), SI."""
@@ -253,8 +279,8 @@ class EcuDiagnostics:
         if routine != "calibrate_valves":
             return 0x31
         node = self.node
-        if node.state == 1 and any(node.demand[: node.n]):
-            return 0x22  # braking under control: not now
+        if any(node.demand[: node.n]):
+            return 0x22  # a braking demand stands: not now
         mask = int(options[0]) if options else (1 << node.n) - 1
         if mask == 0 or mask >> node.n:
             return 0x31
@@ -324,6 +350,7 @@ class EcuDiagnostics:
     def report(self) -> dict[str, Any]:
         """For the node's summary: every DTC that has failed since the last clear, with its status."""
         return {"requests": self.requests, "responses": self.responses, "transport_errors": self.transport_errors,
+                "rx_dropped": self.rx_dropped, "busy_dropped": self.busy_dropped,
                 "session": self.server.session,
                 "dtcs": [{"code": f"{r.entry.display}", "name": r.entry.name, "status": f"0x{r.status:02X}"}
                          for r in self.dtcs.records() if r.status & 0x2C]}

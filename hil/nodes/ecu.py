@@ -420,23 +420,26 @@ class EcuNode(Node):
             forget()
         ctrl.reset()
         if self.monitor is not None:
-            self.monitor.tables[ch] = table
-            self.monitor.reset()
+            self.monitor.reset_line(ch, table)
         self.table_source = source
         self.event(self.t, "TABLE", f"channel {ch + 1}", f"{table.slope_mA_per_MPa:.2f} mA/MPa + "
                    f"{table.offset * 1e3:.2f} mA ({source})")
 
-    def forget_faults(self, t_s: float) -> None:
-        """After a ClearDiagnosticInformation: the channels the monitors held off are given back; the monitors
-        start again (a fault still there is found again)."""
-        if any(self._diag_bad):
-            self.event(t_s, "CHANNEL_ON", "ecu", "sensor faults cleared by a tester")
-        self._diag_bad = [False] * self.n
-        if self.monitor is not None:
-            self.monitor.found.clear()
-            self.monitor.forget_history()
-        for c in self.ctrls:
-            c.reset()
+    def forget_fault(self, t_s: float, kind: str, sensor: int) -> None:
+        """After a ClearDiagnosticInformation of one monitor finding (``kind``, ``sensor``): the channels it held
+        off, and no other finding holds, are given back; the monitors test it again (a fault still there is
+        found again)."""
+        mon = self.monitor
+        if mon is None or (kind, sensor) not in mon.found:
+            return
+        mon.forget(kind, sensor)
+        held = {s for _, s in mon.found}
+        for ch in range(self.n):
+            if self._diag_bad[ch] and 0 not in held and ch + 1 not in held:
+                self._diag_bad[ch] = False
+                self.ctrls[ch].reset()
+                self.event(t_s, "CHANNEL_ON", f"channel {ch + 1}", f"{kind} of sensor {sensor} cleared by a tester")
+        mon.forget_history()
 
     def power_on_reset(self, t_s: float, why: str) -> None:
         """Start again as at power-on (ECUReset, the end of the calibration routine): state init, laws and
@@ -466,7 +469,11 @@ class EcuNode(Node):
         active: list[bool] = []
         for ch in range(self.n):
             c = self.commands[ch]
-            currents.append(0.0 if int(c.mode) == 0 else c.current if int(c.mode) == 1 else None)
+            # the coil current the plant measured (PlantStatusA/B) where it reports one: the valve's force is
+            # that current's, and a coil's resistance over -40..125 degC moves it from the command by -30..+30 %
+            measured = self.coil_current[ch]
+            applied = measured if math.isfinite(measured) else c.current
+            currents.append(0.0 if int(c.mode) == 0 else applied if int(c.mode) == 1 else None)
             # a valve the plant de-energised for a command timeout does not carry the current the ECU commanded
             active.append(self.state == STATE_RUN and self._was_run and not self._ch_off[ch]
                           and not self._zero_bad[ch] and not self._diag_bad[ch]
