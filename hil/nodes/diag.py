@@ -222,6 +222,24 @@ class EcuDiagnostics:
         node.event(node.t, "GAIN", "ecu", f"{name} = {value:g} (written over UDS)")
         return None
 
+    def set_table(self, ch: int, table: CalibrationTable, source: str) -> None:
+        """Give channel ``ch``'s law (and the monitors' prior) a new eq (21) table."""
+        node = self.node
+        tables = list(node.tables)
+        tables[ch] = table
+        node.tables = tables
+        ctrl = node.ctrls[ch]
+        ctrl.table = table  # type: ignore[attr-defined]
+        forget = getattr(ctrl, "forget_line", None)
+        if forget is not None:
+            forget()
+        ctrl.reset()
+        if node.monitor is not None:
+            node.monitor.reset_line(ch, table)
+        node.table_source = source
+        node.event(node.t, "TABLE", f"channel {ch + 1}", f"{table.slope_mA_per_MPa:.2f} mA/MPa + "
+                   f"{table.offset * 1e3:.2f} mA ({source})")
+
     # -- the backend of ecu.uds.UdsServer (SI values)
 
     def identification(self) -> Identification:
@@ -267,7 +285,7 @@ class EcuDiagnostics:
                 return 0x31  # no such channel, or a law without a table
             if not (_SLOPE_RANGE[0] <= slope <= _SLOPE_RANGE[1] and _OFFSET_RANGE[0] <= offset <= _OFFSET_RANGE[1]):
                 return 0x31
-            node.set_table(ch, CalibrationTable.from_line(slope, offset), "written over UDS")
+            self.set_table(ch, CalibrationTable.from_line(slope, offset), "written over UDS")
             return None
         if did.startswith("gain_"):
             name = did[len("gain_"):]
@@ -337,7 +355,7 @@ class EcuDiagnostics:
                     if ch < node.n and self._mask >> ch & 1:
                         table = fits[ch]["table"]
                         if node.tables[ch] is not None:
-                            node.set_table(ch, table, "calibrated by routine 0x0301")
+                            self.set_table(ch, table, "calibrated by routine 0x0301")
                         results += [table.slope, table.offset]
                     else:
                         results += [math.nan, math.nan]

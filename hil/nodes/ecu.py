@@ -408,23 +408,6 @@ class EcuNode(Node):
     def channel_bad_now(self, ch: int) -> bool:
         return self._ch_bad_now[ch]
 
-    def set_table(self, ch: int, table: CalibrationTable, source: str) -> None:
-        """Give channel ``ch``'s law (and the monitors' prior) a new eq (21) table."""
-        tables = list(self.tables)
-        tables[ch] = table
-        self.tables = tables
-        ctrl = self.ctrls[ch]
-        ctrl.table = table  # type: ignore[attr-defined]
-        forget = getattr(ctrl, "forget_line", None)
-        if forget is not None:
-            forget()
-        ctrl.reset()
-        if self.monitor is not None:
-            self.monitor.reset_line(ch, table)
-        self.table_source = source
-        self.event(self.t, "TABLE", f"channel {ch + 1}", f"{table.slope_mA_per_MPa:.2f} mA/MPa + "
-                   f"{table.offset * 1e3:.2f} mA ({source})")
-
     def forget_fault(self, t_s: float, kind: str, sensor: int) -> None:
         """After a ClearDiagnosticInformation of one monitor finding (``kind``, ``sensor``): the channels it held
         off, and no other finding holds, are given back; the monitors test it again (a fault still there is
