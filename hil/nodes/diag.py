@@ -46,7 +46,7 @@ IDENTIFICATION = Identification(spare_part_number="BHIL-ECU-0001", serial_number
 # period), so the receive queue stays bounded whatever the request's length (4095 bytes: 586 frames, 19 periods)
 _ISOTP_PARAMS = {"stmin": 0, "blocksize": 32, "tx_data_length": 8, "tx_data_min_length": 8, "tx_padding": 0xAA,
                  "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000, "max_frame_size": 4095}
-RX_QUEUE = 256  #: diagnostic frames kept between two periods, per request ID (block size 32 needs 33)
+RX_QUEUE = 64  #: diagnostic frames kept between two periods, per request ID (block size 32 needs 33)
 ERROR_EVENTS = 20  #: transport errors logged as events; the rest are counted
 _SLOPE_RANGE = (5.0e-9, 500.0e-9)  #: plausible eq (21) slopes [A/Pa] (5..500 mA/MPa)
 _OFFSET_RANGE = (0.0, 1.0)  #: plausible currents at zero drop [A]
