@@ -65,7 +65,8 @@ from core.errors import ConfigError
 from core.units import MPA
 from ecu.calibration import CalibrationTable, nominal
 
-__all__ = ["CLASSES", "MONITORS", "Finding", "MonitorParams", "SensorMonitor", "equal_pair_probability", "with_params"]
+__all__ = ["ALPHA_CU", "CLASSES", "MONITORS", "Finding", "MonitorParams", "SensorMonitor", "coil_current",
+           "equal_pair_probability", "with_params"]
 
 MONITORS = ("jump", "frozen", "open", "line")
 CLASSES = ("stuck", "bias", "drift")  #: the fault classes the monitors report
@@ -93,6 +94,7 @@ class MonitorParams:
     steady_mA: float = 5.0
     rise_MPa_s: float = 0.05  #: the wheel pressure rises through the valve (tests the low side)
     learn_rise_MPa_s: float = 0.3
+    learn_rise_max_MPa_s: float = 2.0
     learn_drop_MPa: float = 0.1
     persist: int = 5
     extrapolate_frac: float = 0.3
@@ -398,6 +400,7 @@ class SensorMonitor:
         line = self._lines[ch]
         offset = -line.a / line.b if line.b > 0 else self.tables[ch].offset
         i_lo, i_hi = min(cur), max(cur)
+        i_lo_win = i_lo
         if i_lo < 0.9 * offset:  # not energised throughout the window: the open monitor's domain
             self._hi[ch] = self._lo[ch] = 0
             return
@@ -418,7 +421,10 @@ class SensorMonitor:
         recent = (pws[-1] + pws[-2] - pws[-3] - pws[-4]) / (4.0 * self.period) / MPA
         i_lo = min(cur[-3:])
         r_lo, thr_lo = self._residual(line, i_lo, drop)
-        self._hi[ch] = self._hi[ch] + 1 if r_hi > thr_hi else 0
+        # a window whose current moved more than steady_mA (a law that switches, a transient) counts a quarter:
+        # the coil's current, and so the valve's hold, lags a moving command
+        steady_win = i_hi - i_lo_win <= p.steady_mA * 1e-3
+        self._hi[ch] = self._hi[ch] + (4 if steady_win else 1) if r_hi > thr_hi else 0
         tested_lo = rise > p.rise_MPa_s and recent > 2.0 * p.rise_MPa_s
         free = p.extrapolate_free_mA * 1e-3
         steady_now = max(cur[-3:]) - i_lo <= p.steady_mA * 1e-3
@@ -443,7 +449,7 @@ class SensorMonitor:
         bad = 1 if r_hi > thr_hi else -1 if (tested_lo and r_lo < -thr_lo) else 0
         if bad == 0:
             ok("drift", ch + 1)
-        elif (self._hi[ch] if bad > 0 else self._lo[ch] // 4) >= p.persist:
+        elif (self._hi[ch] if bad > 0 else self._lo[ch]) // 4 >= p.persist:
             r, thr, i = (r_hi, thr_hi, i_hi) if bad > 0 else (r_lo, thr_lo, i_lo)
             what = "more than the energised valve holds" if bad > 0 else "less than the valve needs to pass flow"
             # a reading that did not move at all over the window, where the model says it must: stuck
@@ -453,7 +459,9 @@ class SensorMonitor:
                                   f"drop {drop:.3f} MPa at {i * 1e3:.1f} mA, {r:+.3f} MPa from eq (21)'s line "
                                   f"(threshold {thr:.3f}): {what}", r))
         steady = i_hi - i_lo <= p.steady_mA * 1e-3
-        if steady and bad == 0 and rise > p.learn_rise_MPa_s and drop > p.learn_drop_MPa:
+        # learnt only near the equilibrium: a wheel rising fast has the valve opened past it (the drop then
+        # exceeds eq (21)'s by what the flow needs), as laws that do not hold the valve at its edge do
+        if steady and bad == 0 and p.learn_rise_MPa_s < rise < p.learn_rise_max_MPa_s and drop > p.learn_drop_MPa:
             i = sum(cur) / len(cur)
             r, thr = self._residual(line, i, drop)
             if abs(r) < 0.25 * thr:
@@ -542,6 +550,16 @@ class SensorMonitor:
                           "offset_mA": round(-ln.a / ln.b * 1e3, 3) if ok else None, "samples": ln.samples})
         return {"frozen_frames": [s.frozen_n for s in self._sensors], "lines": lines,
                 "found": sorted(f"{kind}:{sensor}" for kind, sensor in self.found)}
+
+
+ALPHA_CU = 3.93e-3  #: copper's resistance temperature coefficient [1/K] (the coil's wire; a property of copper)
+
+
+def coil_current(command: float, temperature_C: float) -> float:
+    """The current [A] a voltage-mode coil driver calibrated at 20 degC drives for ``command`` [A] at an
+    ambient ``temperature_C``: the command / (1 + alpha_Cu (T - 20)). Over -40..125 degC that is the command
+    x 1.31..0.64; the valve's force, and so eq (21), is the real current's."""
+    return command / (1.0 + ALPHA_CU * (temperature_C - 20.0))
 
 
 def equal_pair_probability(ratio: float) -> float:

@@ -12,7 +12,7 @@ import can
 from core.units import MPA
 from ecu import ECU_PERIOD, SAFE_COMMAND, Command, controller_input_window, make_controller
 from ecu.calibration import CalibrationTable, nominal
-from ecu.monitor import MonitorParams, SensorMonitor
+from ecu.monitor import MonitorParams, SensorMonitor, coil_current
 from ecu.zero import LEARNT, ZeroLearner
 from hil.errors import ConfigError
 from hil.nodes.base import (
@@ -452,10 +452,9 @@ class EcuNode(Node):
         active: list[bool] = []
         for ch in range(self.n):
             c = self.commands[ch]
-            # the coil current the plant measured (PlantStatusA/B) where it reports one: the valve's force is
-            # that current's, and a coil's resistance over -40..125 degC moves it from the command by -30..+30 %
-            measured = self.coil_current[ch]
-            applied = measured if math.isfinite(measured) else c.current
+            # the current the coil carries: the driver applies the voltage that drives the command through the
+            # coil's resistance at 20 degC, so at another temperature the copper's resistance moves it
+            applied = coil_current(c.current, self.temperature)
             currents.append(0.0 if int(c.mode) == 0 else applied if int(c.mode) == 1 else None)
             # a valve the plant de-energised for a command timeout does not carry the current the ECU commanded
             active.append(self.state == STATE_RUN and self._was_run and not self._ch_off[ch]
