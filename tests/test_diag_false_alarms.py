@@ -20,10 +20,13 @@ def test_healthy_rigs_raise_no_sensor_fault(tmp_path: Path, capsys: pytest.Captu
     rc = main(["faults", "--false-alarms", "--seeds", "1", "--valves", "6", "--controllers", "smc-lpd,smc-lpd-adaptive",
                "--out", str(tmp_path)])
     result = json.loads((tmp_path / "false_alarms.json").read_text())
-    assert result["scenario_runs"] == 6 * 1 * 2 * 2 and result["tolerance_runs"] == 3 * 2
+    from hil.scenarios import builtin_names
+
+    assert result["scenario_runs"] == len(builtin_names()) * 1 * 2 * 2 and result["tolerance_runs"] == 3 * 2
     assert result["with_alarms"] == [] and rc == 0, result["with_alarms"]
     # every run was a real tracking run, not an empty one
-    assert all(r["rmse_MPa_can"] < 0.05 for r in result["runs"] if r["scenario"] != "calibration")
+    assert all(r["rmse_MPa_can"] < 0.05 for r in result["runs"] if r["scenario"] not in ("calibration", "steps"))
+    assert all(0.0 < r["rmse_MPa_can"] < 1.0 for r in result["runs"] if r["scenario"] == "steps")  # steps: untrackable
     assert "0 run(s) with alarms" in capsys.readouterr().out
 
 
