@@ -1,8 +1,8 @@
 """The ECU's UDS server (ecu.uds) judged by udsoncan's own client: identification, live DIDs, sessions and S3,
 ECUReset, writes, routines, DTCs with freeze frames, clearing, and every NRC, over a connection that hands the
-client's bytes straight to UdsServer.handle. The client's DID codecs are built here with ``struct`` from the DID
-table's fields, so the table, not the server's encoder, is what the bytes are checked against; a few responses
-are also pinned byte for byte."""
+client's bytes straight to UdsServer.handle. The client's DID codecs (hil.run.diaglink.TableCodec, which
+`hil diag` uses too) are built with ``struct`` from the DID table's fields, so the table, not the server's
+encoder, is what the bytes are checked against; a few responses are also pinned byte for byte."""
 
 from __future__ import annotations
 
@@ -26,7 +26,6 @@ from ecu.uds import (
     EXTENDED,
     ROUTINES,
     SNAPSHOT_DIDS,
-    Did,
     Identification,
     RoutineState,
     RoutineStatus,
@@ -34,6 +33,7 @@ from ecu.uds import (
     did_markdown,
     routine_markdown,
 )
+from hil.run.diaglink import client_config as tester_config
 
 IDENT = Identification("BH-4711-ECU", "SN-000123", "0.1.0")
 STUCK1 = 0x50112A
@@ -128,35 +128,11 @@ class DirectConnection(BaseConnection):
         return self.rx.popleft()
 
 
-STRUCT = {">u1": "B", ">i2": "h", ">u2": "H", ">u4": "I", ">f4": "f", ">f8": "d"}
-NOT_AVAILABLE = {"B": 0xFF, "h": -0x8000, "H": 0xFFFF, "I": 0xFFFFFFFF}
-
-
-class TableCodec(udsoncan.DidCodec):
-    """A DID's codec from its table entry: values by field name in the table's units (not SI), None for n/a."""
-
-    def __init__(self, did: Did) -> None:
-        self.did = did
-        self.codes = [STRUCT[f.dtype] for f in did.fields]
-        super().__init__(">" + "".join(self.codes))
-
-    def encode(self, *values: Any) -> bytes:
-        (by_name,) = values
-        raw = [v if c in "fd" else round(v / f.scale) for f, c, v in
-               zip(self.did.fields, self.codes, (by_name[f.name] for f in self.did.fields))]
-        return struct.pack(self.packstr or "", *raw)
-
-    def decode(self, did_payload: bytes) -> dict[str, float | None]:
-        raw = struct.unpack(self.packstr or "", did_payload)
-        return {f.name: (r if c in "fd" else None if r == NOT_AVAILABLE[c] else r * f.scale)
-                for f, c, r in zip(self.did.fields, self.codes, raw)}
-
-
 def client_config() -> dict[str, Any]:
-    config = dict(udsoncan.configs.default_client_config)
-    config["data_identifiers"] = {d.did: udsoncan.AsciiCodec(d.ascii) if d.ascii else TableCodec(d) for d in DIDS}
-    config["data_identifiers"][UNKNOWN_DID] = udsoncan.DidCodec(">B")  # the client knows it, the server does not
-    config["request_timeout"] = 1.0
+    """The project's tester configuration (hil.run.diaglink: one struct-built codec per DID of the table),
+    plus a DID the client knows and the server does not."""
+    config = tester_config(request_timeout=1.0)
+    config["data_identifiers"][UNKNOWN_DID] = udsoncan.DidCodec(">B")
     return config
 
 
