@@ -53,7 +53,7 @@ COPY --from=requirements /requirements.txt /tmp/requirements.txt
 RUN python3 -m pip install --no-cache-dir -r /tmp/requirements.txt && rm /tmp/requirements.txt
 
 # The package itself, non-editable; its dependencies are already satisfied.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY core ./core
 COPY hil ./hil
 COPY ecu ./ecu

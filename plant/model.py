@@ -22,6 +22,7 @@ from core.command import SAFE_COMMAND, ValveCommand, ValveMode
 from core.errors import ConfigError
 from plant.driver import on_voltage, pwm_on_ticks
 from plant.hydraulics import ChannelConstants, flow, seat_force
+from plant.kernel import advance
 from plant.params import PlantConfig
 from plant.profiles import Profile
 from plant.sensors import PressureSensor
@@ -137,56 +138,15 @@ class Plant:
         pm_b = self.master.value(t0 + tick)
         dpm = (pm_b - pm_a) / tick
         phase = self.ticks % cfg.pwm_period_ticks
-        sqrt = math.sqrt
         for ch in range(self.n):
             s = self.states[ch]
             volt = self.voltage(ch, phase)
             i_inf = volt / self._R[ch]
             decay = self._coil_decay[ch]
-            # The right-hand side of plant.hydraulics.derivatives and its semi-implicit update, written
-            # out here because the 1 kHz path must not pay for two calls per substep; the integrator test
-            # checks this loop against solve_ivp on derivatives().
-            (kA, A0, flow_k, dpt2, inv_C, cv_k, cv_crack, Ki, A_st, rho_L, B, f0, ks_kxe, flow_cos, inv_m, xm,
-             k_c, c_c, km, den) = self._fast[ch]
-            x, v, i, pw = s.x, s.v, s.i, s.pw
-            for k in range(nsub):
-                dp = pm_a + dpm * (k * h) - pw
-                if x <= 0.0:
-                    aj = daj = 0.0
-                else:
-                    aj = kA * x
-                    daj = kA
-                    if aj > A0:
-                        aj = A0
-                        daj = 0.0
-                dp2 = dp * dp
-                r2 = dp2 + dpt2
-                r4 = sqrt(sqrt(r2))
-                g = dp / r4
-                q = flow_k * aj * g
-                dpc = -dp - cv_crack
-                if dpc > 0.0:
-                    q -= cv_k * dpc / sqrt(sqrt(dpc * dpc + dpt2))
-                dpw = inv_C * q  # (14)
-                dq = flow_k * (daj * v * g + aj * (0.5 * dp2 + dpt2) / (r2 * r4) * (dpm - dpw))
-                # -Fe + Fs + Fh - FB of eq (1), with (3), (4), (10), (5)
-                f = (-Ki * i + f0 - ks_kxe * x + A_st * dp - flow_cos * aj * dp * (1.0 - aj / A0)
-                     - rho_L * dq - B * v)
-                if 0.0 <= x <= xm:
-                    v += h * f * inv_m
-                    x += h * v
-                else:  # seat or end stop: the contact spring and damper taken implicitly, stable at any h
-                    wall = 0.0 if x < 0.0 else xm
-                    a_free = f * inv_m
-                    v_new = (v + h * (a_free - km * (x - wall))) / den
-                    fc1 = -k_c * (x + h * v_new - wall) - c_c * v_new
-                    if (wall == 0.0 and fc1 < 0.0) or (wall != 0.0 and fc1 > 0.0):
-                        v_new = v + h * a_free  # it would pull: the spool leaves the wall
-                    v = v_new
-                    x += h * v
-                pw += h * dpw
-                i = i_inf + (i - i_inf) * decay
-            s.x, s.v, s.i, s.pw = x, v, i, pw
+            # The right-hand side of plant.hydraulics.derivatives and its semi-implicit update, written out
+            # in plant.kernel (compiled where the install could build it); the integrator test checks it
+            # against solve_ivp on derivatives().
+            s.x, s.v, s.i, s.pw = advance(s.x, s.v, s.i, s.pw, pm_a, dpm, h, nsub, i_inf, decay, *self._fast[ch])
         self.ticks += 1
         self.outputs = self._outputs(pm_b)
         return self.outputs

@@ -229,3 +229,48 @@ def test_benchmark_reports_every_figure() -> None:
     figures = benchmark(n=50, repeat=1)
     assert set(figures) >= {"encode_us", "decode_us", "cantools_encode_us", "cantools_decode_us"}
     assert all(v > 0 for v in figures.values())
+
+
+def _si_reference(name: str, si: dict[str, float]) -> dict[str, float]:
+    """SI values to the DBC's units, saturated to [min|max]: the rule of Codec.encode_si, written out here."""
+    from core.units import CONVERSIONS
+
+    msg = DB.get_message_by_name(name)
+    out = {}
+    for key, v in si.items():
+        sig = msg.get_signal_by_name(key)
+        _, (mul, div) = CONVERSIONS.get(sig.unit or "", ((1.0, 1.0), (1.0, 1.0)))
+        x = v * mul / div
+        out[key] = min(max(x, sig.minimum), sig.maximum)
+    return out
+
+
+@pytest.mark.parametrize("name", NAMES)
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_generated_si_interface_equals_the_unit_rule(name: str, data: st.DataObject) -> None:
+    """The generated SI encoder and decoder give the bytes and values of the unit conversion done by hand:
+    values beyond the DBC's range saturate, a signal left out encodes as 0, decoding converts every unit."""
+    from core.units import CONVERSIONS
+
+    msg = DB.get_message_by_name(name)
+    si: dict[str, float] = {}
+    for sig in msg.signals:
+        if sig.name in E2E_SIGNALS or not data.draw(st.booleans()):
+            continue
+        (mul, div), _ = CONVERSIONS.get(sig.unit or "", ((1.0, 1.0), (1.0, 1.0)))
+        lo, hi = sig.minimum * mul / div, sig.maximum * mul / div
+        span = hi - lo
+        si[sig.name] = data.draw(st.floats(lo - span, hi + span, allow_nan=False, allow_infinity=False))
+    counter = data.draw(st.integers(0, e2e.COUNTER_MAX))
+    encoded = CODEC.encode_si(name, si, counter)
+    assert encoded == CODEC.encode(name, _si_reference(name, si), counter)
+    _, values = CODEC.decode_si(msg.frame_id, encoded)
+    _, plain = CODEC.decode(msg.frame_id, encoded)
+    expected = {}
+    for key, v in plain.items():
+        (mul, div), _ = CONVERSIONS.get(msg.get_signal_by_name(key).unit or "", ((1.0, 1.0), (1.0, 1.0)))
+        expected[key] = v * mul / div
+    assert values == expected
+    with pytest.raises(CodecError):
+        CODEC.encode_si(name, {**si, "NoSuchSignal": 1.0}, counter)

@@ -55,7 +55,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         from hil.bus.local import dead_reason
 
         try:
-            writer = can.CanutilsLogWriter(str(out), channel="vcan0")
+            from hil.nodes.recorder import CandumpWriter
+            writer = CandumpWriter(str(out), channel="vcan0")
         except OSError as err:
             raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
         rec = RecorderNode(bus, writer)
@@ -107,7 +108,8 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
     sched = Schedule.from_codec(Codec(load_database(dbc_path(args))))
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
         try:
-            writer = can.CanutilsLogWriter(str(out), channel="vcan0")
+            from hil.nodes.recorder import CandumpWriter
+            writer = CandumpWriter(str(out), channel="vcan0")
         except OSError as err:
             raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
 

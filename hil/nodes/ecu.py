@@ -152,6 +152,10 @@ class EcuNode(Node):
         if not 1 <= int(fit_frames) <= 50:
             raise ConfigError(f"fit_frames {fit_frames}: give 1 (the newest reading) to 50 frames")
         self.fit_frames = int(fit_frames)
+        self._wheel_keys = tuple(f"WheelPressure{ch + 1}" for ch in range(n))  # the 1 kHz frame's keys, once
+        self._demand_keys = {m: tuple(f"{prefix}{ch + 1}" for ch in range(n)) for m, prefix in
+                             (("BrakePressureDemand", "PressureDemand"),
+                              ("BrakePressureDemandNext", "PressureDemandNext"))}
         self._pp_period = pp_period
         # the newest readings (bus time, [pm, pw1..]) the laws' pressures are fitted to
         self._recent: deque[tuple[float, list[float]]] = deque(maxlen=self.fit_frames)
@@ -203,11 +207,13 @@ class EcuNode(Node):
     def _consume(self, name: str, v: dict[str, float], t_s: float) -> bool:
         if name == "PlantPressures":
             zero = self.zero
+            pm_raw = v["MasterPressure"]
+            raw_wheels = [v[key] for key in self._wheel_keys]
             if zero.active and self._standstill():
-                zero.feed([v["MasterPressure"], *(v[f"WheelPressure{ch + 1}"] for ch in range(self.n))])
+                zero.feed([pm_raw, *raw_wheels])
                 if zero.state == LEARNT:
                     self._zero_learnt(t_s)
-            pm = zero.correct(0, v["MasterPressure"])
+            pm = zero.correct(0, pm_raw)
             problem = plausibility.master_problem(pm, self.limits)
             if problem is not None:
                 self.event(t_s, "IMPLAUSIBLE", name, problem)
@@ -216,7 +222,7 @@ class EcuNode(Node):
             any_ok = False
             corrected = []
             for ch in range(self.n):
-                raw = v[f"WheelPressure{ch + 1}"]
+                raw = raw_wheels[ch]
                 pw = zero.correct(ch + 1, raw)
                 corrected.append(pw)
                 problem = plausibility.pressure_problem(pm, pw, self.limits)
@@ -233,18 +239,16 @@ class EcuNode(Node):
             self._fresh = True
             if self.monitor is not None:
                 still = self._demand_seen and self.rig_state == 0 and not any(self.demand[: self.n])
-                raws = [v["MasterPressure"], *(v[f"WheelPressure{ch + 1}"] for ch in range(self.n))]
-                self.monitor.feed(self.rx_timestamp, pm, corrected, still, raws)
+                self.monitor.feed(self.rx_timestamp, pm, corrected, still, [pm_raw, *raw_wheels])
             if self.fit_frames > 1:
                 self._recent.append((self.rx_timestamp, [pm, *self.pw[: self.n]]))
             return any_ok
         if name in ("BrakePressureDemand", "BrakePressureDemandNext"):
-            prefix = "PressureDemand" if name == "BrakePressureDemand" else "PressureDemandNext"
             values = []
-            for ch in range(self.n):
-                d = v[f"{prefix}{ch + 1}"]
+            for key in self._demand_keys[name]:
+                d = v[key]
                 if not (math.isfinite(d) and 0.0 <= d <= self.limits.ref_max):
-                    self.event(t_s, "IMPLAUSIBLE", name, f"{prefix}{ch + 1} {d / MPA!r} MPa")
+                    self.event(t_s, "IMPLAUSIBLE", name, f"{key} {d / MPA!r} MPa")
                     return False
                 values.append(d)
             if name == "BrakePressureDemandNext":

@@ -6,7 +6,31 @@ from typing import Any
 
 import can
 
-__all__ = ["RecorderNode"]
+__all__ = ["CandumpWriter", "RecorderNode"]
+
+
+class CandumpWriter(can.CanutilsLogWriter):
+    """python-can's candump -L writer with a fast path for the frames of this rig: a classic data frame with an
+    11-bit ID, in time order, on the writer's default channel. Such a line is formatted here in one f-string,
+    character for character as the parent writes it (a test compares the two on every kind of frame); every
+    other frame (error, remote, extended, CAN FD, a time step back, a channel of its own) goes to the parent."""
+
+    def __init__(self, file: Any, channel: str = "vcan0", append: bool = False) -> None:
+        super().__init__(file, channel=channel, append=append)
+        chan: Any = channel
+        if isinstance(chan, int) or (isinstance(chan, str) and chan.isdigit()):
+            chan = f"can{chan}"  # as the parent names a numbered channel
+        self._prefix = f") {chan} "
+
+    def on_message_received(self, msg: can.Message) -> None:
+        ts = msg.timestamp
+        last = self.last_timestamp
+        if (last is None or ts is None or ts < last or msg.channel is not None or msg.is_error_frame
+                or msg.is_extended_id or msg.is_remote_frame or msg.is_fd):
+            super().on_message_received(msg)
+            return
+        self.file.write(f"({ts:f}{self._prefix}{msg.arbitration_id:03X}#{msg.data.hex().upper()}"
+                        f"{' R' if msg.is_rx else ' T'}\n")
 
 
 class RecorderNode:

@@ -8,8 +8,6 @@ import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import can
-
 from hil.bus.broker import Broker
 from hil.errors import HilError
 from hil.run.buses import open_bus
@@ -162,7 +160,8 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
         if kw.get("interface") == "socketcan":
             kw["fd"] = True  # a recorder hears everything: without it the kernel hides CAN FD frames from it
         with open_bus(kw) as bus:
-            writer = can.CanutilsLogWriter(log_path, channel="vcan0")
+            from hil.nodes.recorder import CandumpWriter
+            writer = CandumpWriter(log_path, channel="vcan0")
             rec = RecorderNode(bus, writer, (checker,) if checker is not None else ())
             try:
                 q.put(ChildMessage(Kind.READY, "recorder", os.getpid(), None))

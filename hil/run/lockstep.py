@@ -83,7 +83,8 @@ def run_lockstep(
     ticks_run = {"plant": 0, "ecu": 0}
     with hub.bus() as rbus:
         nodes: dict[str, Any] = {"plant": new_plant(), "ecu": new_ecu()}
-        writer = can.CanutilsLogWriter(str(log), channel="vcan0")
+        from hil.nodes.recorder import CandumpWriter
+        writer = CandumpWriter(str(log), channel="vcan0")
         recorder = RecorderNode(rbus, writer)
 
         def events(k: int, t: float) -> None:  # scheduled process restarts: kill a node, or start a fresh one

@@ -55,7 +55,8 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
             link = Link(raw, sched.tick, timeout=timeout, every=sched.every, fingerprint=dbc_fingerprint(opts.dbc),
                         role={"plant": "rig"}.get(role, role))
             if role == "recorder":
-                writer = can.CanutilsLogWriter(log_path, channel="vcan0")
+                from hil.nodes.recorder import CandumpWriter
+                writer = CandumpWriter(log_path, channel="vcan0")
 
                 def write(msg: can.Message) -> None:
                     msg.channel = None

@@ -83,6 +83,10 @@ class _Compiled:
     choices: dict[str, dict[str, int]]  # signal -> label -> raw value
     encode: Callable[[Mapping[str, float | str], int], bytes]  # raises TypeError on a label
     decode: Callable[[int], dict[str, float]]  # payload as a little-endian integer -> values
+    #: the SI interface generated the same way: SI values converted and saturated inline (raises TypeError
+    #: on a label, which the slow path of Codec.encode_si handles), and a decoder straight to SI
+    encode_si: Callable[[Mapping[str, float | str], int], bytes]
+    decode_si: Callable[[int], dict[str, float]]
     source: str  # the generated code of encode and decode, kept for debugging
 
 
@@ -145,14 +149,36 @@ def _generate(msg: Message, fields: dict[str, _Field], payload: tuple[_Field, ..
     else:
         enc.append(f"    return x.to_bytes({msg.length}, 'little')")
     dec = ["def decode(x):", "    return {"]
+    dec_si = ["def decode_si(x):", "    return {"]
     for f in fields.values():
         raw = f"((x >> {f.start}) & {f.mask:#x})"
         if f.sign_bit:
             # (raw ^ s) - s sign-extends a two's-complement field whose sign bit is s.
             raw = f"(({raw} ^ {f.sign_bit:#x}) - {f.sign_bit:#x})"
         dec.append(f"        {f.name!r}: {raw} * {f.scale!r} + {f.offset!r},")
+        if f.unit in CONVERSIONS:  # the DBC's unit to SI, the expression of Codec.to_si
+            (mul, div), _ = CONVERSIONS[f.unit]
+            dec_si.append(f"        {f.name!r}: ({raw} * {f.scale!r} + {f.offset!r}) * {mul!r} / {div!r},")
+        else:
+            dec_si.append(f"        {f.name!r}: {raw} * {f.scale!r} + {f.offset!r},")
     dec.append("    }")
-    return "\n".join(enc + [""] + dec) + "\n"
+    dec_si.append("    }")
+    # encode_si: each given value converted from SI and saturated to the DBC's [min|max] as Codec.encode_si's
+    # slow path does it, then the lines of encode; a signal left out encodes as raw 0, unconverted
+    enc_si = ["def encode_si(signals, counter):", "    get = signals.get", "    x = 0"]
+    for i, f in enumerate(payload):
+        _, (mul, div) = CONVERSIONS.get(f.unit, ((1.0, 1.0), (1.0, 1.0)))
+        enc_si += [
+            f"    v = get({f.name!r})",
+            "    if v is None:",
+            "        v = 0",
+            "    else:",
+            f"        v = v * {mul!r} / {div!r}",
+            f"        v = {f.minimum!r} if v < {f.minimum!r} else {f.maximum!r} if v > {f.maximum!r} else v",
+        ]
+        enc_si += enc[4 + 4 * i: 7 + 4 * i]  # the range check and the packing of encode
+    enc_si += enc[3 + 4 * len(payload):]
+    return "\n".join(enc + [""] + dec + [""] + enc_si + [""] + dec_si) + "\n"
 
 
 def _compile(msg: Message) -> _Compiled:
@@ -195,6 +221,8 @@ def _compile(msg: Message) -> _Compiled:
         choices=choices,
         encode=namespace["encode"],  # type: ignore[arg-type]
         decode=namespace["decode"],  # type: ignore[arg-type]
+        encode_si=namespace["encode_si"],  # type: ignore[arg-type]
+        decode_si=namespace["decode_si"],  # type: ignore[arg-type]
         source=source,
     )
 
@@ -329,6 +357,12 @@ class Codec:
         saturated to the DBC's ranges: what a sender puts on the bus when its value is beyond what the frame
         can carry (a sensor's reading past the top of the signal, a current beyond CoilCurrentCmd). NaN or
         infinity is not saturated: :class:`CodecError`, as in :meth:`encode`. Labels pass unchanged."""
+        fast = self._by_name.get(name)
+        if fast is not None and fast.payload_names.issuperset(signals):
+            try:  # the generated SI encoder; a label or a counter that is no int takes the path below
+                return fast.encode_si(signals, counter)
+            except TypeError:
+                pass
         conv = self._from_si.get(name)
         if conv is None:
             self._compiled(name)  # the unknown-message error, with suggestions
@@ -351,9 +385,12 @@ class Codec:
         return values
 
     def decode_si(self, frame_id: int, data: bytes | bytearray) -> tuple[str, dict[str, float]]:
-        """:meth:`decode` with every value in SI (:meth:`to_si`)."""
-        name, values = self.decode(frame_id, data)
-        return name, self.to_si(name, values)
+        """:meth:`decode` with every value in SI (:meth:`to_si`), by the generated SI decoder."""
+        c = self._by_id.get(frame_id)
+        if c is None or len(data) != c.length:
+            name, values = self.decode(frame_id, data)  # the errors of decode
+            return name, self.to_si(name, values)
+        return c.name, c.decode_si(int.from_bytes(data, "little"))
 
     def decode(
         self, frame_id: int, data: bytes | bytearray, *, check_ranges: bool = False

@@ -91,7 +91,7 @@ def data_id_register(data_id: int) -> int:
     return _feed(0x00, (data_id & 0xFF, data_id >> 8))
 
 
-def crc_continue(register: int, data: bytes) -> int:
+def crc_continue(register: int, data: bytes | bytearray) -> int:
     """Feed ``data`` into a CRC register from :func:`data_id_register`; the result is the profile-11 CRC."""
     return _feed(register, data)
 

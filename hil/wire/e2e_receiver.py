@@ -12,7 +12,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from enum import StrEnum
 
-from hil.wire.e2e import COUNTER_MAX, FRAME_LENGTH, counter_of, crc_ok
+from hil.wire.e2e import COUNTER_MAX, E2E_LENGTHS, FRAME_LENGTH, crc_continue, crc_ok, data_id_register
 
 
 class Status(StrEnum):
@@ -59,6 +59,7 @@ class E2EReceiver:
         self.counts: Counter[str] = Counter()
         self.transitions: Counter[str] = Counter()  #: "FROM->TO" of the state machine, e.g. "VALID->INVALID"
         self.resets = 0
+        self._register = data_id_register(frame_id) if 0 <= frame_id <= 0xFFFF and length in E2E_LENGTHS else -1
         self.reset()
 
     def reset(self) -> None:
@@ -70,14 +71,21 @@ class E2EReceiver:
         self.state: SmState = SmState.NODATA
         self.last_counter: int | None = None
         self.window: deque[Status] = deque(maxlen=self.config.window_size)
+        self._good = 0  # how many of the window's statuses are in _GOOD, and in _BAD (kept as it slides)
+        self._bad = 0
         self.status = Status.NONEWDATA
 
     def _classify(self, payload: bytes | bytearray | None) -> Status:
         if payload is None:
             return Status.NONEWDATA
-        if len(payload) != self.length or not crc_ok(self.frame_id, payload):
+        if len(payload) != self.length:
             return Status.ERROR
-        counter = counter_of(payload)
+        if self._register >= 0:  # the CRC from the data ID's register, computed once (hil.wire.e2e.crc_ok)
+            if payload[-1] != crc_continue(self._register, payload[:-1]):
+                return Status.ERROR
+        elif not crc_ok(self.frame_id, payload):
+            return Status.ERROR
+        counter = payload[-2] >> 4  # hil.wire.e2e.counter_of; the length is one of the E2E lengths here
         if counter > COUNTER_MAX:
             return Status.ERROR
         last, self.last_counter = self.last_counter, counter
@@ -117,9 +125,20 @@ class E2EReceiver:
             if st in (Status.NONEWDATA, Status.ERROR):
                 return False
             self.state = SmState.INIT
-        self.window.append(st)
-        ok = sum(1 for s in self.window if s in _GOOD)
-        err = sum(1 for s in self.window if s in _BAD)
+        window = self.window
+        if len(window) == window.maxlen:  # the oldest status leaves the window
+            old = window[0]
+            if old in _GOOD:
+                self._good -= 1
+            elif old in _BAD:
+                self._bad -= 1
+        window.append(st)
+        if st in _GOOD:
+            self._good += 1
+        elif st in _BAD:
+            self._bad += 1
+        ok = self._good
+        err = self._bad
         if self.state == SmState.INIT:
             if err > cfg.max_error_init:
                 self.state = SmState.INVALID
