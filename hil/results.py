@@ -152,11 +152,16 @@ class CampaignController(TypedDict):
     rmse_MPa_median: float
     rmse_MPa_p95: float
     rmse_MPa_max: float
-    rmse_MPa: list[float]
+
+
+class CampaignPerValve(TypedDict):
+    file: str  #: rmse.npy beside campaign.json: one row per controller, one column per valve
+    rows: list[str]  #: the controllers, in row order
+    unit: str
 
 
 class Campaign(TypedDict):
-    """campaign.json: every controller over the same drawn valves."""
+    """campaign.json: every controller over the same drawn valves (the per-valve RMSE in rmse.npy)."""
 
     valves: int
     seed: int
@@ -165,6 +170,13 @@ class Campaign(TypedDict):
     controllers: dict[str, CampaignController]
     elapsed_s: float
     jobs: int
+    engine: str  #: "dask" or "in-process"
+    workers: int
+    scheduler: str | None
+    chunk_valves: int
+    draw_block_valves: int
+    valve_steps_per_s: float
+    per_valve: CampaignPerValve
 
 
 def problems(value: object, schema: Any, where: str = "$") -> list[str]:

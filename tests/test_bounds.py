@@ -9,7 +9,6 @@ limit and a timeout, so that an unbounded read fails the test instead of the mac
 
 from __future__ import annotations
 
-import concurrent.futures
 import os
 import resource
 import subprocess
@@ -55,38 +54,25 @@ def _one_error(res: subprocess.CompletedProcess[str], *expected: str) -> str:
 # ----------------------------------------------------------------------------------- campaign --jobs
 
 
-class _InlinePool:
-    """Stands in for ProcessPoolExecutor: records the workers asked for, runs the jobs here (no fork)."""
+def test_campaign_jobs_are_capped_at_the_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
+    import contextlib
+
+    from hil.analysis.campaign import run_campaign
+    from hil.run import cluster
 
     asked: list[int] = []
 
-    def __init__(self, max_workers: int, mp_context: Any = None, initializer: Any = None,
-                 initargs: tuple[Any, ...] = ()) -> None:
-        _InlinePool.asked.append(max_workers)
-        if initializer is not None:
-            initializer(*initargs)
-
-    def __enter__(self) -> _InlinePool:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        return None
-
-    def submit(self, fn: Any, *args: Any) -> concurrent.futures.Future[Any]:
-        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
-        fut.set_result(fn(*args))
-        return fut
-
-
-def test_campaign_jobs_are_capped_at_the_cpus(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hil.analysis.campaign import run_campaign
+    @contextlib.contextmanager
+    def no_cluster(scheduler: str | None, jobs: int) -> Any:
+        asked.append(jobs)
+        raise ConfigError("stopped here: the test only looks at the workers asked for")
+        yield  # pragma: no cover
 
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _InlinePool)
-    _InlinePool.asked.clear()
-    res = run_campaign(1, ["pwm", "smc", "ol-lpd"], duration=0.11, progress=False, jobs=100_000)
-    assert _InlinePool.asked and max(_InlinePool.asked) <= 2  # was 100000 workers forked at once
-    assert res["jobs"] <= 2
+    monkeypatch.setattr(cluster, "client", no_cluster)
+    with pytest.raises(ConfigError, match="stopped here"):
+        run_campaign(1, ["pwm", "smc", "ol-lpd"], duration=0.11, progress=False, jobs=100_000)
+    assert asked == [2]  # was 100000 workers forked at once
 
 
 def test_campaign_says_when_jobs_are_capped(tmp_path: Path) -> None:
@@ -282,12 +268,9 @@ def test_run_refuses_a_sensor_fault_on_a_channel_the_scenario_lacks(tmp_path: Pa
 
 
 def test_campaign_refuses_too_few_samples_instead_of_rmse_zero() -> None:
-    from hil.analysis.campaign import run_campaign, run_controller
+    from hil.analysis.campaign import run_campaign, run_chunk
 
     with pytest.raises(ConfigError, match="at least 10"):
         run_campaign(1, ["pwm"], duration=0.05, progress=False)
-    from hil.analysis.campaign import draw_valves
-
-    valves, temps = draw_valves(1, 0)
     with pytest.raises(ConfigError, match="tracking sample"):
-        run_controller(valves, temps, "pwm", 0, 0.0001)
+        run_chunk(0, 1, "pwm", 0, 0.0001)

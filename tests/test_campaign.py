@@ -1,16 +1,25 @@
-"""The tolerance campaign: valves drawn within tolerance, JSON and PNG written, SMC-LPD robust to them."""
+"""The tolerance campaign: valves drawn within tolerance, chunks on Dask distributed (embedded or an existing
+cluster), results streamed to rmse.npy, the same numbers whatever ran them."""
 
 from __future__ import annotations
 
 import json
+import os
+import re
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from hil.analysis.campaign import draw_valves, run_campaign
+from hil.analysis.campaign import BLOCK, draw_block, draw_valves, run_campaign, run_chunk
 from hil.cli import main
+from hil.errors import ConfigError
 from plant import VALVE1
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_draws_are_seeded_and_within_three_sigma() -> None:
@@ -21,22 +30,100 @@ def test_draws_are_seeded_and_within_three_sigma() -> None:
     assert np.all(np.abs(dv - VALVE1.dv) <= 3 * 5e-6 + 1e-12)
     assert dv.std() > 2e-6  # they really vary
     assert ta.min() >= -3.0 and ta.max() <= 24.0
+    c, tc = draw_block(3, 1)
+    assert len(c) == BLOCK and c != draw_block(3, 0)[0] and c == draw_block(3, 1)[0] and tc.max() <= 24.0
 
 
 def test_campaign_small(tmp_path: Path) -> None:
-    res = run_campaign(6, ["pwm", "smc-lpd"], seed=1, duration=3.0, out=tmp_path, progress=False)
+    res = run_campaign(6, ["pwm", "smc-lpd"], seed=1, duration=3.0, out=tmp_path, progress=False, jobs=1)
     data = json.loads((tmp_path / "campaign.json").read_text())
     assert (tmp_path / "campaign.png").stat().st_size > 10_000
-    assert len(data["controllers"]["smc-lpd"]["rmse_MPa"]) == 6
+    rmse = np.load(tmp_path / "rmse.npy")
+    assert rmse.shape == (2, 6) and np.all(np.isfinite(rmse)) and data["per_valve"]["rows"] == ["pwm", "smc-lpd"]
+    assert np.array_equal(rmse[1], res["rmse_MPa"]["smc-lpd"])
+    assert data["controllers"]["smc-lpd"]["rmse_MPa_max"] == pytest.approx(rmse[1].max())
+    assert data["engine"] == "in-process" and data["workers"] == 1
     assert res["controllers"]["smc-lpd"]["rmse_MPa_median"] < res["controllers"]["pwm"]["rmse_MPa_median"]
 
 
-def test_campaign_results_do_not_depend_on_processes() -> None:
-    one = run_campaign(3, ["pwm", "smc"], seed=2, duration=0.5, progress=False, jobs=1)
-    two = run_campaign(3, ["pwm", "smc"], seed=2, duration=0.5, progress=False, jobs=2)
-    assert two["jobs"] == 2
+def test_a_valve_does_not_depend_on_chunks_or_count() -> None:
+    """Valve k's result depends on the seed and k alone: chunked differently, or drawn among fewer valves,
+    it is the same number (the draw blocks of hil.analysis.campaign.BLOCK)."""
+    whole = run_chunk(0, 2 * BLOCK, "smc", 4, 0.3)
+    assert np.array_equal(run_chunk(BLOCK, BLOCK, "smc", 4, 0.3), whole[BLOCK:])
+    assert np.array_equal(run_chunk(0, 5, "smc", 4, 0.3), whole[:5])
+    assert not np.array_equal(run_chunk(0, 5, "smc", 5, 0.3), whole[:5])  # another seed, other valves
+    with pytest.raises(ConfigError, match="block"):
+        run_chunk(7, 5, "smc", 4, 0.3)
+
+
+def test_vector_and_scalar_laws_give_the_same_campaign(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The campaign's vectorised laws (ecu.vector) against the scalar laws stepped per valve: equal RMSE."""
+    import hil.analysis.campaign as campaign
+
+    fast = {c: run_chunk(0, 40, c, 2, 1.0) for c in ("pwm", "ol-lpd", "smc", "smc-lpd")}
+    monkeypatch.setattr(campaign, "vector_law", lambda *a, **k: None)
+    for c, r in fast.items():
+        assert np.array_equal(run_chunk(0, 40, c, 2, 1.0), r), c
+
+
+def test_embedded_cluster_equals_in_process(tmp_path: Path) -> None:
+    one = run_campaign(300, ["pwm", "smc"], seed=2, duration=0.5, progress=False, jobs=1, chunk=BLOCK)
+    two = run_campaign(300, ["pwm", "smc"], seed=2, duration=0.5, progress=False, jobs=2, chunk=BLOCK,
+                       out=tmp_path)
+    assert two["engine"] == "dask" and two["workers"] == 2 and "127.0.0.1" in two["scheduler"]
     for c in ("pwm", "smc"):
-        assert one["controllers"][c]["rmse_MPa"] == two["controllers"][c]["rmse_MPa"]
+        assert np.array_equal(one["rmse_MPa"][c], two["rmse_MPa"][c])
+    data = json.loads((tmp_path / "campaign.json").read_text())
+    assert data["engine"] == "dask" and data["workers"] == 2 and data["chunk_valves"] == BLOCK
+
+
+def _start(*argv: str, log: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(argv, stdout=log.open("wb"), stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+
+
+@pytest.mark.slow
+def test_external_scheduler_gives_the_embedded_results(tmp_path: Path) -> None:
+    """A user's own cluster: `dask scheduler` and `dask worker` processes on 127.0.0.1, `hil campaign
+    --scheduler tcp://...`: the same RMSE, valve for valve, as the embedded cluster, and campaign.json says where
+    it ran."""
+    sched_log, worker_log = tmp_path / "scheduler.log", tmp_path / "worker.log"
+    dask = [sys.executable, "-m", "distributed.cli"]
+    scheduler = _start(*dask[:2], "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+                       "--no-dashboard", "--dashboard-address", "127.0.0.1:0", log=sched_log)
+    worker = None
+    try:
+        address = None
+        deadline = time.monotonic() + 60
+        while address is None and time.monotonic() < deadline and scheduler.poll() is None:
+            m = re.search(r"Scheduler at:\s+(tcp://127\.0\.0\.1:\d+)", sched_log.read_text(errors="replace"))
+            address = m.group(1) if m else None
+            time.sleep(0.2)
+        assert address, f"no scheduler address:\n{sched_log.read_text()[-2000:]}"
+        worker = _start(*dask[:2], "distributed.cli.dask_worker", address, "--nworkers", "2", "--nthreads", "1",
+                        "--host", "127.0.0.1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0", log=worker_log)
+        argv = ["campaign", "--valves", "600", "--controllers", "pwm,smc-lpd", "--duration", "0.5", "--chunk",
+                "256", "--no-progress"]
+        assert main([*argv, "--out", str(tmp_path / "embedded")]) == 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and worker_log.read_text(errors="replace").count("Registered to") < 2:
+            time.sleep(0.2)
+        assert main([*argv, "--scheduler", address, "--out", str(tmp_path / "external")]) == 0
+    finally:
+        for p in (worker, scheduler):
+            if p is not None:
+                p.terminate()
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    ext = json.loads((tmp_path / "external" / "campaign.json").read_text())
+    emb = json.loads((tmp_path / "embedded" / "campaign.json").read_text())
+    assert ext["engine"] == "dask" and ext["scheduler"] == address and ext["workers"] == 2
+    assert emb["scheduler"].startswith("embedded LocalCluster")
+    assert np.array_equal(np.load(tmp_path / "external" / "rmse.npy"), np.load(tmp_path / "embedded" / "rmse.npy"))
+    assert ext["controllers"] == emb["controllers"]
 
 
 def test_campaign_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
@@ -46,3 +133,30 @@ def test_campaign_rejects_bad_input(capsys: pytest.CaptureFixture[str]) -> None:
     assert "unknown controller 'smc-lpq'" in capsys.readouterr().err
     assert main(["campaign", "--valves", "2", "--jobs", "0", "--no-progress"]) == 2
     assert "--jobs must be at least 1" in capsys.readouterr().err
+    assert main(["campaign", "--valves", "2", "--chunk", "100", "--no-progress"]) == 2
+    assert "--chunk 100 must be a multiple of 256" in capsys.readouterr().err
+    assert main(["campaign", "--valves", "2", "--scheduler", "127.0.0.1:8786", "--no-progress"]) == 2
+    assert "give the scheduler's address, e.g. --scheduler tcp://" in capsys.readouterr().err
+    assert main(["campaign", "--valves", "2", "--duration", "0.2", "--scheduler", "tcp://127.0.0.1:9",
+                 "--no-progress"]) == 2
+    assert "cannot reach it" in capsys.readouterr().err
+
+
+def test_embedded_cluster_listens_on_loopback_only() -> None:
+    """Every listening socket of the embedded cluster (scheduler, its HTTP server, nannies, workers) is on
+    127.0.0.1: nothing the project starts by default listens beyond loopback."""
+    import ipaddress
+
+    import psutil
+
+    from hil.run import cluster
+
+    with cluster.client(None, 2) as (client, where):
+        assert len(client.scheduler_info()["workers"]) == 2
+        me = psutil.Process()
+        pids = {me.pid, *(p.pid for p in me.children(recursive=True))}
+        listening = [c for c in psutil.net_connections(kind="inet")
+                     if c.status == psutil.CONN_LISTEN and c.pid in pids]
+    assert len(listening) >= 5, listening  # scheduler, HTTP server, two nannies, two workers
+    for c in listening:
+        assert ipaddress.ip_address(c.laddr.ip).is_loopback, f"{where}: listens on {c.laddr}"

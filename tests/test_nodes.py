@@ -363,6 +363,55 @@ def test_a_stall_of_the_plant_itself_is_not_a_command_timeout() -> None:
         assert not any(plant.timed_out) and plant.stats["timeouts"] == 0
 
 
+class _Late(can.BusABC):  # type: ignore[misc]
+    """A bus whose received frames are not visible yet while ``hold`` (a real bus's reader thread that has not
+    pulled them from the socket when the stalled process runs again)."""
+
+    def __init__(self, inner: can.BusABC) -> None:
+        super().__init__(channel="late")
+        self.inner = inner
+        self.hold = False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return (None if self.hold else self.inner.recv(0.0)), False
+
+    def shutdown(self) -> None:
+        self.inner.shutdown()
+
+
+@pytest.mark.parametrize("stall_ms", [40, 60])
+def test_a_stall_of_the_plant_is_not_taken_for_lost_commands_when_they_come_late(stall_ms: int) -> None:
+    """The same stall when the queued commands become visible only a tick after the plant runs again: its
+    receivers must not count the cycles it could not watch as empty (which made ValveCommandA INVALID and
+    timed the channels out, opening every valve), and the command timeout must not count the stall."""
+    hub = SimHub()
+    with hub.bus() as inner, hub.bus() as ebus:
+        pbus = _Late(inner)
+        plant = PlantNode(pbus, CODEC, _SC1)
+        ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
+        for k in range(200):
+            if k % 10 == 0:
+                ecu.step(k * 0.001)
+            plant.step(k * 0.001)
+        assert not any(plant.timed_out)
+        for k in range(200, 200 + stall_ms, 10):  # the plant misses stall_ms; the ECU keeps sending
+            ecu.step(k * 0.001)
+        pbus.hold = True
+        plant.step((200 + stall_ms) * 0.001)  # runs again before its bus shows the queued frames
+        pbus.hold = False
+        for k in range(201 + stall_ms, 260 + stall_ms):
+            if k % 10 == 0:
+                ecu.step(k * 0.001)
+            plant.step(k * 0.001)
+        transitions = plant.receiver("ValveCommandA").transitions
+        assert plant.stats["timeouts"] == 0 and not any(plant.timed_out), plant.events
+        assert "VALID->INVALID" not in transitions, transitions
+        assert plant.stats["own_stalls"] == 1
+
+
 def test_demand_loss_is_a_safe_state_and_the_ecu_resumes() -> None:
     """A demand that stops is handled as lost sensors: 0 mA, EcuFaults bit 4, then back on valid frames."""
     from hil.nodes.base import FAULT_DEMAND_LOST, STATE_RUN, STATE_SAFE

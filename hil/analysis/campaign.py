@@ -12,10 +12,12 @@ cone half angle sigma 0.3 deg; ambient temperature uniform in -3..+24 degC (Figs
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -23,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from ecu import ECU_PERIOD, Measurement, make_controller
+from ecu.vector import vector_law
 from hil.errors import ConfigError
 from hil.scenarios import scenario
 from hil.sim.experiments import calibrate
@@ -37,18 +40,20 @@ ECU_EVERY = round(ECU_PERIOD / TICK)  #: plant ticks per ECU period
 MIN_SAMPLES = 10
 """Fewest tracking samples (one per ECU period after the first) an RMSE is computed from; fewer is refused."""
 MIN_DURATION = (MIN_SAMPLES * ECU_EVERY + 1) * TICK  #: the shortest --duration that gives MIN_SAMPLES [s]
+CHUNK = 4096  #: valves per task (a multiple of BLOCK); the results do not depend on it
 
 
 def samples(duration: float, tick: float = TICK) -> int:
-    """How many tracking samples :func:`run_controller` takes in ``duration`` seconds."""
+    """How many tracking samples :func:`simulate_valves` takes in ``duration`` seconds."""
     return max(0, (int(round(duration / tick)) - 1) // ECU_EVERY)
 
 
-def effective_jobs(jobs: int | None, controllers: list[str]) -> tuple[int, str | None]:
-    """(processes to use, a note when ``jobs`` was capped): at most one per CPU and one per controller.
+def effective_jobs(jobs: int | None, controllers: list[str] | None = None) -> tuple[int, str | None]:
+    """(worker processes of the embedded cluster, a note when ``jobs`` was capped): at most one per CPU.
 
     ``jobs`` below 1 is a :class:`ConfigError`; more than the CPUs is capped at ``os.cpu_count()`` with a
-    note (forking thousands of workers only thrashes the machine), more than the controllers silently.
+    note (starting thousands of workers only thrashes the machine). ``controllers`` is not used any more
+    (the work is cut by valves too, so every worker has work).
     """
     cpus = os.cpu_count() or 1
     note = None
@@ -59,7 +64,7 @@ def effective_jobs(jobs: int | None, controllers: list[str]) -> tuple[int, str |
     elif jobs > cpus:
         note = f"--jobs {jobs} is more than the {cpus} CPU(s) here; using {cpus}"
         jobs = cpus
-    return max(1, min(jobs, len(controllers))), note
+    return max(1, jobs), note
 
 
 @dataclass(frozen=True)
@@ -72,8 +77,12 @@ class Tolerances:
 
 
 def draw_valves(n: int, seed: int, tol: Tolerances = Tolerances()) -> tuple[list[ValveParams], np.ndarray]:
-    rng = np.random.default_rng(seed)
+    """``n`` valves and ambient temperatures from one stream of ``seed`` (used by ``hil faults --false-alarms``
+    and the benchmarks; the campaign draws by blocks, :func:`draw_block`)."""
+    return _draw(np.random.default_rng(seed), n, tol)
 
+
+def _draw(rng: np.random.Generator, n: int, tol: Tolerances) -> tuple[list[ValveParams], np.ndarray]:
     def z() -> np.ndarray:
         return np.clip(rng.standard_normal(n), -3.0, 3.0)
 
@@ -87,45 +96,67 @@ def draw_valves(n: int, seed: int, tol: Tolerances = Tolerances()) -> tuple[list
     return valves, temps
 
 
-def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str, seed: int,
-                   duration: float, progress: Any = None) -> np.ndarray:
+BLOCK = 256
+"""Valves per draw block. Valve k of a campaign is valve k % BLOCK of block k // BLOCK, drawn from its own
+stream of (seed, block), with its sensor offsets and noise from two more streams of (seed, block): a valve's
+parameters and results depend on the seed and k alone, not on how many valves are drawn, how they are cut
+into chunks or which worker runs them."""
+
+
+def _streams(seed: int, block: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """The block's three streams: valve parameters, sensor offsets, sensor noise."""
+    return tuple(np.random.default_rng([seed, block, k]) for k in range(3))  # type: ignore[return-value]
+
+
+def draw_block(seed: int, block: int, tol: Tolerances = Tolerances()) -> tuple[list[ValveParams], np.ndarray]:
+    """The BLOCK valves and ambient temperatures of draw block ``block``."""
+    return _draw(_streams(seed, block)[0], BLOCK, tol)
+
+
+def simulate_valves(valves: list[ValveParams], temps: np.ndarray, controller: str, duration: float,
+                    offsets: np.ndarray, noise: Callable[[], np.ndarray], progress: Any = None) -> np.ndarray:
     """Tracking RMSE [Pa] of each valve under one controller (at the ECU rate, as in Table 2).
 
     Timing as in a lockstep run: the ECU steps every 10th tick on the measurements taken at the end of the
     tick before, and its command drives the coils from that tick on (PWM mode at tick resolution). The
-    sensors (fixed offset, white noise, quantisation, as in plant.model) are read only at the ticks the ECU
-    uses. ``progress`` is called with the number of ticks done since the last call.
+    sensors (fixed ``offsets`` (2, n) of master and wheel sensor, white ``noise()`` (2, n) per reading,
+    quantisation, as in plant.model) are read only at the ticks the ECU uses. The law runs over arrays
+    (:mod:`ecu.vector`) where it has a vector form, else per valve. ``progress`` is called with the number of
+    ticks done since the last call.
     """
     sc = scenario("tracking")
     n = len(valves)
     ch = VectorChannels(valves, temperature_C=temps)
     sp = SensorParams()
-    rng = np.random.default_rng(seed + 1)
-    offsets = rng.uniform(-sp.offset_max, sp.offset_max, (2, n))
     kw: dict[str, Any] = {}
     if controller not in ("smc", "pwm"):
-        kw["table"] = calibrate(VALVE1, [0.10 + 0.02 * k for k in range(11)])
-    ctrls = [make_controller(controller, **kw) for _ in range(n)]
+        kw["table"] = campaign_table()
+    vec = vector_law(controller, n, **kw)
+    ctrls = [] if vec is not None else [make_controller(controller, **kw) for _ in range(n)]
     sched = Schedule.of(ch.tick, ECU_PERIOD)
     every = sched.every
     plant = VectorPlant(ch, sc.master)  # driven as the scalar Plant is: commands latched, the plant's driver
     sensor = PressureSensor.of(sp)
-    st: dict[str, Any] = {"pm_meas": [0.0] * n, "pw_meas": np.zeros(n), "err2": np.zeros(n), "count": 0}
+    st: dict[str, Any] = {"pm_meas": np.zeros(n), "pw_meas": np.zeros(n), "err2": np.zeros(n), "count": 0}
     temps_f = [float(t) for t in temps]
     mode = np.zeros(n, dtype=int)
     cur = np.zeros(n)
     duty = np.zeros(n)
 
     def ecu_step(j: int, t: float) -> None:  # the direct link: every law on the readings of the tick before
+        nonlocal mode, cur, duty
         ref = sc.reference.value(t)
         ref_rate = sc.reference.rate(t)
         if j > 0:
             st["err2"] += (st["pw_meas"] - ref) ** 2
             st["count"] += 1
-        pm_meas, pw_list = st["pm_meas"], st["pw_meas"].tolist()
-        for c_j, c in enumerate(ctrls):
-            cmd = c.step(Measurement(pm_meas[c_j], pw_list[c_j], ref, temps_f[c_j], ref_rate))
-            mode[c_j], cur[c_j], duty[c_j] = cmd.mode, cmd.current, cmd.duty
+        if vec is not None:
+            mode, cur, duty = vec.step(st["pm_meas"], st["pw_meas"], ref, ref_rate)
+        else:
+            pm_list, pw_list = st["pm_meas"].tolist(), st["pw_meas"].tolist()
+            for c_j, c in enumerate(ctrls):
+                cmd = c.step(Measurement(pm_list[c_j], pw_list[c_j], ref, temps_f[c_j], ref_rate))
+                mode[c_j], cur[c_j], duty[c_j] = cmd.mode, cmd.current, cmd.duty
         plant.apply(mode, cur, duty)
         if progress is not None:
             progress(every)
@@ -133,9 +164,8 @@ def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str
     def plant_step(k: int, t: float) -> None:
         plant.step()
         if k % every == every - 1:  # what the ECU reads at the next tick: the plant's sensors (plant.sensors)
-            noise = rng.standard_normal((2, n))
-            q = sensor.read_array(np.stack([np.full(n, plant.pm), ch.pw]), offsets, noise)
-            st["pm_meas"], st["pw_meas"] = q[0].tolist(), q[1]
+            q = sensor.read_array(np.stack([np.full(n, plant.pm), ch.pw]), offsets, noise())
+            st["pm_meas"], st["pw_meas"] = q[0], q[1]
 
     simulate(sched, sched.ticks(duration), ecu=ecu_step, plant=plant_step)
     err2, count = st["err2"], st["count"]
@@ -145,58 +175,64 @@ def run_controller(valves: list[ValveParams], temps: np.ndarray, controller: str
     return np.sqrt(err2 / count)
 
 
-_shared_progress: Any = None
+@functools.lru_cache(maxsize=1)
+def campaign_table() -> Any:
+    """The table the table-based laws get: valve 1's calibration sweep (as the paper's rig), once per process."""
+    return calibrate(VALVE1, [0.10 + 0.02 * k for k in range(11)])
 
 
-def _init_worker(counter: Any) -> None:
-    global _shared_progress
-    _shared_progress = counter
+def run_chunk(first: int, count: int, controller: str, seed: int, duration: float,
+              progress: Any = None) -> np.ndarray:
+    """Tracking RMSE [Pa] of campaign valves ``first`` .. ``first + count - 1`` under ``controller``.
+
+    ``first`` is a multiple of :data:`BLOCK`. One task of the campaign: it draws its own valves from the seed,
+    so that nothing but these numbers travels to a worker, and its result is the same on any worker.
+    """
+    if first % BLOCK or count < 1:
+        raise ConfigError(f"a campaign chunk starts on a block of {BLOCK} valves and has some; got {first}+{count}")
+    blocks = range(first // BLOCK, (first + count - 1) // BLOCK + 1)
+    valves: list[ValveParams] = []
+    temps: list[np.ndarray] = []
+    offsets: list[np.ndarray] = []
+    noise_rngs: list[np.random.Generator] = []
+    sp = SensorParams()
+    for b in blocks:
+        v_rng, o_rng, n_rng = _streams(seed, b)
+        vb, tb = _draw(v_rng, BLOCK, Tolerances())
+        valves += vb
+        temps.append(tb)
+        offsets.append(o_rng.uniform(-sp.offset_max, sp.offset_max, (2, BLOCK)))
+        noise_rngs.append(n_rng)
+    keep = count
+
+    def noise() -> np.ndarray:  # every block draws its whole width each reading, used or not (see BLOCK)
+        return np.concatenate([r.standard_normal((2, BLOCK)) for r in noise_rngs], axis=1)[:, :keep]
+
+    return simulate_valves(valves[:keep], np.concatenate(temps)[:keep], controller, duration,
+                           np.concatenate(offsets, axis=1)[:, :keep], noise, progress)
 
 
-def _bump(ticks: int) -> None:
-    with _shared_progress.get_lock():
-        _shared_progress.value += ticks
-
-
-def _controller_job(job: tuple[list[ValveParams], np.ndarray, str, int, float]) -> np.ndarray:
-    valves, temps, controller, seed, duration = job
-    return run_controller(valves, temps, controller, seed, duration, _bump)
-
-
-def _run_all(valves: list[ValveParams], temps: np.ndarray, controllers: list[str], seed: int,
-             duration: float, jobs: int, bar: Any) -> dict[str, np.ndarray]:
-    """Every controller's RMSE array; the controllers run in ``jobs`` processes (fork) when ``jobs`` > 1."""
-    if jobs <= 1 or len(controllers) <= 1:
-        out = {}
-        for c in controllers:
-            bar.set_postfix_str(c)
-            out[c] = run_controller(valves, temps, c, seed, duration, bar.update)
-        return out
-    import concurrent.futures
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("fork")  # the valves and the imports are inherited, not pickled
-    counter = ctx.Value("q", 0)
-    with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
-                                                initargs=(counter,)) as pool:
-        futures = {c: pool.submit(_controller_job, (valves, temps, c, seed, duration)) for c in controllers}
-        pending = set(futures.values())
-        while pending:
-            _, pending = concurrent.futures.wait(pending, timeout=0.2)
-            bar.n = counter.value
-            bar.refresh()
-        return {c: f.result() for c, f in futures.items()}
+def chunks(n: int, chunk: int) -> list[tuple[int, int]]:
+    """(first, count) of each chunk of ``chunk`` valves (a multiple of BLOCK) covering valves 0 .. n-1."""
+    return [(first, min(chunk, n - first)) for first in range(0, n, chunk)]
 
 
 def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float = 6.0,
-                 out: Path | str | None = None, progress: bool = True, jobs: int | None = None) -> dict[str, Any]:
-    """Draw ``n`` valves, run every controller on all of them, write campaign.json and campaign.png to ``out``.
+                 out: Path | str | None = None, progress: bool = True, jobs: int | None = None,
+                 scheduler: str | None = None, chunk: int = CHUNK) -> dict[str, Any]:
+    """Draw ``n`` valves, run every controller on all of them, write campaign.json, rmse.npy and campaign.png.
 
-    ``jobs``: processes for the controllers (default: one per CPU, at most one per controller, never more
-    than the CPUs); the results do not depend on it. Every argument and ``out`` (created and proven
-    writable) are checked before anything is computed: a problem is a one-line :class:`ConfigError`.
+    The work is cut into chunks of ``chunk`` valves per controller and run on Dask distributed
+    (:mod:`hil.run.cluster`): an embedded local cluster of ``jobs`` worker processes (default: one per CPU,
+    never more than the CPUs), or the existing cluster whose scheduler is at ``scheduler`` (``tcp://HOST:PORT``).
+    ``jobs=1`` without a scheduler runs in this process. The results do not depend on any of this. Each
+    chunk's RMSE goes into ``rmse.npy`` (one row per controller, in MPa) as it arrives, so memory does not grow
+    with ``n``. Every argument and ``out`` are checked before anything is computed: a problem is a one-line
+    :class:`ConfigError`.
     """
     from tqdm import tqdm
+
+    from hil.run import cluster
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"--valves must be at least 1, got {n}")
@@ -210,33 +246,49 @@ def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float 
         raise ConfigError(f"--duration {duration} s gives {samples(duration)} tracking sample(s) (one per 10 ms "
                           f"ECU period); an RMSE needs at least {MIN_SAMPLES}: give --duration {MIN_DURATION:g} "
                           "or more")
-    jobs, _ = effective_jobs(jobs, controllers)
+    if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < BLOCK or chunk % BLOCK:
+        raise ConfigError(f"--chunk {chunk} must be a multiple of {BLOCK} valves (the draw block), e.g. --chunk 2048")
+    workers = 0  # the cluster at --scheduler has its own
+    if scheduler is None:
+        workers, _ = effective_jobs(jobs, controllers)
     dest: Path | None = None
     if out is not None:
         from hil.files import out_dir
 
         dest = out_dir(out)
-    valves, temps = draw_valves(n, seed)
+    ticks_per_valve = int(round(duration / TICK))
     results: dict[str, Any] = {"valves": n, "seed": seed, "duration_s": duration, "tolerances": {
-        k: v for k, v in Tolerances().__dict__.items()}, "controllers": {}}
-    ticks = int(round(duration / TICK)) * len(controllers)
-    t0 = time.perf_counter()
-    with tqdm(total=ticks, desc=f"campaign {n} valves", unit="tick", disable=not progress) as bar:
-        rmse = {c: r / MPA for c, r in _run_all(valves, temps, controllers, seed, duration, jobs, bar).items()}
-    for c, r in rmse.items():
-        results["controllers"][c] = {
-            "rmse_MPa_mean": float(r.mean()), "rmse_MPa_median": float(np.median(r)),
-            "rmse_MPa_p95": float(np.percentile(r, 95)), "rmse_MPa_max": float(r.max()),
-            "rmse_MPa": [float(v) for v in r],
-        }
-    results["elapsed_s"] = time.perf_counter() - t0
-    results["jobs"] = jobs
-    if dest is not None:
-        try:
-            (dest / "campaign.json").write_text(json.dumps(results, indent=1) + "\n")
-            _plot(rmse, dest / "campaign.png", n)
-        except OSError as err:
-            raise ConfigError(f"--out {dest}: cannot write the results ({err.strerror or err})") from err
+        k: v for k, v in Tolerances().__dict__.items()}, "controllers": {}, "chunk_valves": chunk,
+        "draw_block_valves": BLOCK}
+    with cluster.rmse_store(dest, len(controllers), n) as store:
+        t0 = time.perf_counter()
+        total = ticks_per_valve * n * len(controllers)
+        with tqdm(total=total, desc=f"campaign {n} valves", unit="valve-tick", unit_scale=True,
+                  disable=not progress) as bar:
+            engine = cluster.run_tasks(run_chunk, controllers, chunks(n, chunk), seed, duration,
+                                       lambda row, first, pa: store.put(row, first, pa / MPA), bar.update,
+                                       jobs=workers, scheduler=scheduler, ticks_per_valve=ticks_per_valve)
+        results["elapsed_s"] = time.perf_counter() - t0
+        rmse = {c: np.asarray(store.rows[j]) for j, c in enumerate(controllers)}  # MPa
+        for c, r in rmse.items():
+            results["controllers"][c] = {
+                "rmse_MPa_mean": float(r.mean()), "rmse_MPa_median": float(np.median(r)),
+                "rmse_MPa_p95": float(np.percentile(r, 95)), "rmse_MPa_max": float(r.max()),
+            }
+        results.update(engine)
+        results["jobs"] = engine["workers"]
+        results["valve_steps_per_s"] = total / results["elapsed_s"] if results["elapsed_s"] > 0 else None
+        results["per_valve"] = {"file": "rmse.npy", "rows": list(controllers), "unit": "MPa"}
+        if dest is not None:
+            try:
+                store.flush()
+                tmp = dest / ".campaign.json.tmp"
+                tmp.write_text(json.dumps(results, indent=1) + "\n")
+                os.replace(tmp, dest / "campaign.json")
+                _plot(rmse, dest / "campaign.png", n)
+            except OSError as err:
+                raise ConfigError(f"--out {dest}: cannot write the results ({err.strerror or err})") from err
+        results["rmse_MPa"] = {c: r.copy() for c, r in rmse.items()}  # for Python callers, not in the JSON
     return results
 
 

@@ -134,6 +134,10 @@ class _Rx:
         self.seen = False
 
 
+STALL_SLACK_S = 0.004
+"""How much later than its own period a node may drain before it counts as stalled (scheduling jitter)."""
+
+
 class Node:
     """Shared plumbing: alive counters, sending, draining through the E2E receivers, events, soak frames."""
 
@@ -172,6 +176,10 @@ class Node:
         self._soak_seq = 0
         self.tx_ok = 0  # frames handed to the bus without error (soak frames excluded)
         self.t = 0.0
+        #: this node's own loop period [s] (the plant's tick, the ECU's period; subclasses set it). A call of
+        #: :meth:`drain` later than this plus STALL_SLACK_S after the one before is a stall of this node.
+        self.loop_period: float | None = None
+        self._prev_close: float | None = None
         self.stats: dict[str, int] = {
             "tx": 0,
             "tx_errors": 0,
@@ -189,6 +197,7 @@ class Node:
             "rx_wrong_sequence": 0,
             "rx_not_valid": 0,
             "rx_invalid": 0,
+            "own_stalls": 0,
         }
 
     def cycle_of(self, name: str) -> float:
@@ -318,7 +327,22 @@ class Node:
         self._close_cycles(t_s)
 
     def _close_cycles(self, t_s: float) -> None:
-        """Feed ``check(None)`` for every reception cycle that ended without a frame."""
+        """Feed ``check(None)`` for every reception cycle that ended without a frame.
+
+        Not for the cycles this node could not watch: after a stall of its own loop (a drain later than
+        ``loop_period`` + STALL_SLACK_S after the last), the frames sent meanwhile may still be on their way in
+        (a bus's reader thread, the socket), and counting those cycles as empty made a stalled plant's
+        ValveCommandA receiver INVALID and timed its channels out with the ECU's commands on the bus. Each
+        receiver that saw nothing gets one more cycle from now instead; frames really lost in the stall still
+        show in the alive counters of the next ones (OKSOMELOST, WRONGSEQUENCE).
+        """
+        prev, self._prev_close = self._prev_close, t_s
+        if prev is not None and self.loop_period is not None and t_s - prev > self.loop_period + STALL_SLACK_S:
+            self.stats["own_stalls"] += 1
+            self.event(t_s, "OWN_STALL", self.ROLE, f"{(t_s - prev) * 1e3:.1f} ms since the last drain")
+            for rx in self._rx.values():
+                if not rx.seen and rx.next_due is not None:
+                    rx.next_due = max(rx.next_due, t_s + rx.period + rx.grace)
         for rx in self._rx.values():
             if rx.seen:
                 rx.seen = False

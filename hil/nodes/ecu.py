@@ -101,6 +101,7 @@ class EcuNode(Node):
             raise ConfigError("sensor_timeout_periods and resume_periods must be at least 1")
         #: the control period: ValveCommandA's cycle time in the DBC (10 ms, the paper's 100 Hz)
         self.period = codec.cycle_time_s("ValveCommandA") or ECU_PERIOD
+        self.loop_period = self.period
         consumed = ecu_side_reception(codec, self.period, n, ("BrakePressureDemand", "BrakePressureDemandNext"))
         super().__init__(bus, codec, epoch, consumed, e2e_config)
         # what the ECU's frames can carry, from the DBC

@@ -93,6 +93,7 @@ class PlantNode(Node):
         self.n = n
         self.limits = dbc_limits(codec, limits)
         self.tick_s = self.plant.config.tick
+        self.loop_period = self.tick_s
         # how far ahead BrakePressureDemandNext looks: one cycle of the demand frames (the DBC's)
         self.demand_period = self.cycle_of("BrakePressureDemand")
         self._demand_ticks = round(self.demand_period / self.tick_s)
@@ -200,6 +201,11 @@ class PlantNode(Node):
         self.drain(t_s)
         missed = int(round(t_s / self.tick_s)) - self.plant.ticks
         if missed > 0:
+            # Nor may it age the commands: the ticks this process did not run are not counted against the
+            # newest command of each channel (its successors may still be queued, see Node._close_cycles).
+            now = self._now_tick
+            self._last_used_tick = [None if last is None else min(now, last + missed)
+                                    for last in self._last_used_tick]
             catch_up = min(missed, self.MAX_CATCH_UP)
             for _ in range(catch_up):
                 self.plant.step()

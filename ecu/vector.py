@@ -1,0 +1,195 @@
+"""The control laws stepped for many channels at once (numpy arrays), for the tolerance campaign.
+
+Each class here is the scalar law of the same name (``ecu.pwm``, ``ecu.lpd``, ``ecu.smc``) written over
+arrays: one element per valve, the same expressions in the same order, so every element's command is the
+one the scalar law gives, to the bit (``tests/test_vector_laws.py`` steps both side by side). The scalar law
+is built once to check the parameters and to hold them; only its parameters and table are used.
+
+Only what the campaign feeds is covered: the reference's rate is always given (``Measurement.pw_ref_rate``),
+and the temperature is not an input of these laws. ``smc-lpd-adaptive`` (online identification per channel)
+has no vector form; :func:`vector_law` returns None for it and the campaign steps the scalar law per valve.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from ecu.base import I_MAX, MODE_CURRENT, MODE_OFF, MODE_PWM, make_controller
+
+MPA = 1.0e6
+
+__all__ = ["VECTOR_LAWS", "VectorLaw", "vector_law"]
+
+Arrays = tuple[np.ndarray, np.ndarray, np.ndarray]  #: (mode, current [A], duty) per channel
+
+
+class VectorLaw:
+    """``n`` channels of one law: ``step(pm, pw, ref, ref_rate)`` -> (mode, current, duty) arrays."""
+
+    name = ""
+
+    def __init__(self, n: int, **kw: Any) -> None:
+        self.proto = make_controller(self.name, **kw)  # the parameter checks and defaults of the scalar law
+        self.p = self.proto.params
+        self.T = self.proto.period
+        self.n = n
+        self.reset()
+
+    def reset(self) -> None:
+        raise NotImplementedError
+
+    def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
+        raise NotImplementedError
+
+
+def _clamp_current(i: np.ndarray) -> np.ndarray:
+    return np.minimum(np.maximum(i, 0.0), I_MAX)  # Controller.clamp_current
+
+
+class VectorPwm(VectorLaw):
+    """`pwm` (ecu.pwm.PwmPressure) over arrays."""
+
+    name = "pwm"
+
+    def reset(self) -> None:
+        self.integral = np.zeros(self.n)
+        self._pw_hist: deque[np.ndarray] = deque(maxlen=int(self.p["rise_window"]) + 1)
+
+    def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
+        p = self.p
+        T = self.T
+        dref = ref_rate
+        e = (ref - pw) / MPA
+        lim = p["int_limit_MPa_s"]
+        h = self._pw_hist
+        h.append(pw.copy())
+        if len(h) < 2:
+            stuck = e < 0.0
+        else:
+            stuck = (e < 0.0) & ((h[-1] - h[0]) / MPA < p["rise_thr_MPa"])
+        self.integral = np.where(stuck, self.integral, np.maximum(-lim, np.minimum(lim, self.integral + e * T)))
+        wanted = (p["kp"] * e + p["ki"] * self.integral) * MPA + dref * T
+        dp = pm - pw
+        pos = dp > 0.0
+        rate = np.where(pos, p["g"] * np.sqrt(np.where(pos, dp, 0.0)), 0.0)
+        ok = (wanted > 0.0) & (rate > 0.0)
+        open_frac = np.where(ok, np.minimum(1.0, wanted / np.where(ok, rate * T, 1.0)), 0.0)
+        open_frac = np.where(open_frac < p["min_open"], 0.0, open_frac)
+        n = self.n
+        return np.full(n, int(MODE_PWM)), np.full(n, p["i_on"]), 1.0 - open_frac
+
+
+class VectorOpenLoopLpd(VectorLaw):
+    """`ol-lpd` (ecu.lpd.OpenLoopLPD) over arrays."""
+
+    name = "ol-lpd"
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
+        table = self.proto.table  # type: ignore[attr-defined]
+        dp_des = pm - ref
+        i = np.where(dp_des <= 0.0, 0.0, _clamp_current(table.offset + table.slope * dp_des))
+        return np.where(i > 0.0, int(MODE_CURRENT), int(MODE_OFF)), i, np.zeros(self.n)
+
+
+class _VectorSmcBase(VectorLaw):
+    """The state the sliding-mode laws share (ecu.smc._SmcBase): surface, rates, windows, saturation."""
+
+    def reset(self) -> None:
+        n = self.n
+        self.integral = np.zeros(n)
+        self._lim = self.p.get("int_limit_MPa_s", np.inf)
+        self._pw_prev: np.ndarray | None = None
+        self._dpw_f = np.zeros(n)
+        self._pw_hist: deque[np.ndarray] = deque(maxlen=int(self.p.get("rise_window", 1.0)) + 1)
+        self._pm_hist: deque[np.ndarray] = deque(maxlen=int(self.p.get("rate_window", 1.0)) + 1)
+        self._sat = np.zeros(n, dtype=int)
+
+    def _dpw(self, pw: np.ndarray) -> np.ndarray:
+        T = self.T
+        dpw = np.zeros(self.n) if self._pw_prev is None else (pw - self._pw_prev) / MPA / T
+        self._pw_prev = pw.copy()
+        tau = self.p.get("dpw_filter_s", 0.0)
+        if tau > 0.0:
+            a = T / (tau + T)
+            self._dpw_f = self._dpw_f + a * (dpw - self._dpw_f)
+            dpw = self._dpw_f
+        return dpw
+
+    def _surface(self, pw: np.ndarray, e: np.ndarray) -> np.ndarray:
+        """The anti-windup freeze (saturation, pw standing still) and S = e + lambda integral(e), eq (24)."""
+        h = self._pw_hist
+        h.append(pw.copy())
+        if len(h) < 2:
+            stuck = e > 0.0
+        else:
+            stuck = (e > 0.0) & ((h[-1] - h[0]) / MPA < self.p["rise_thr_MPa"])
+        freeze = ((self._sat > 0) & (e > 0.0)) | ((self._sat < 0) & (e < 0.0)) | stuck
+        lim = self._lim
+        nxt = self.integral + e * self.T
+        nxt = np.where(nxt > lim, lim, np.where(nxt < -lim, -lim, nxt))
+        self.integral = np.where(freeze, self.integral, nxt)
+        return e + self.p["lam"] * self.integral
+
+    def _finish(self, i_raw: np.ndarray) -> Arrays:
+        i = _clamp_current(i_raw)
+        self._sat = np.where(i_raw > I_MAX, 1, np.where(i_raw < 0.0, -1, 0))
+        return np.where(i > 0.0, int(MODE_CURRENT), int(MODE_OFF)), i, np.zeros(self.n)
+
+
+class VectorSmcLpd(_VectorSmcBase):
+    """`smc-lpd` (ecu.smc.SmcLpd): eq (29) with the feed-forward of eq (27), over arrays."""
+
+    name = "smc-lpd"
+
+    def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
+        p = self.p
+        e = (pw - ref) / MPA  # eq (23)
+        dpw = self._dpw(pw)
+        dref = ref_rate / MPA
+        table = self.proto.table  # type: ignore[attr-defined]
+        S = self._surface(pw, e)
+        slope_mpa = table.slope * MPA
+        deriv = self.proto.derivative_sign * p["d_gain"] * (dref - dpw) / p["lam"]  # type: ignore[attr-defined]
+        hold = (pm - (ref if p["ff_ref"] else pw)) / MPA
+        if p["lead_s"] > 0.0:
+            h = self._pm_hist
+            h.append(pm.copy())
+            dpm = (h[-1] - h[0]) / MPA / (self.T * (len(h) - 1)) if len(h) > 1 else np.zeros(self.n)
+            hold = hold + p["lead_s"] * (dpm - dref)
+        i_eq = slope_mpa * (deriv + hold) + table.offset  # eq (27)
+        return self._finish(i_eq + p["k"] * S)  # eq (29)
+
+
+class VectorSmcLpdPrinted(VectorSmcLpd):
+    name = "smc-lpd-printed"
+
+
+class VectorSmc(_VectorSmcBase):
+    """`smc` (ecu.smc.Smc): the sliding-mode baseline without the eq (21) feed-forward, over arrays."""
+
+    name = "smc"
+
+    def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
+        p = self.p
+        e = (pw - ref) / MPA
+        self._dpw(pw)
+        S = self._surface(pw, e)
+        sat = np.maximum(-1.0, np.minimum(1.0, S / p["phi"]))
+        return self._finish(p["i0"] + p["k"] * S + p["eta"] * sat)
+
+
+VECTOR_LAWS: dict[str, type[VectorLaw]] = {
+    cls.name: cls for cls in (VectorPwm, VectorOpenLoopLpd, VectorSmcLpd, VectorSmcLpdPrinted, VectorSmc)
+}
+
+
+def vector_law(name: str, n: int, **kw: Any) -> VectorLaw | None:
+    """The vector form of law ``name`` for ``n`` channels, or None where there is none (step the scalar law)."""
+    cls = VECTOR_LAWS.get(name)
+    return None if cls is None else cls(n, **kw)
