@@ -86,6 +86,8 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["run", "--valves", "valve1,valve1,valve1,valve1,valve1"], "gives 5 channel(s)"),
         (["run", "--duration", "-1"], "--duration -1.0 must be a positive"),
         (["run", "--duration", "nan"], "must be a positive"),
+        (["run", "--lockstep", "--duration", "1e7"], "beyond the longest run this tool takes"),  # before: days of work
+        (["record", "--duration", "1e9"], "beyond the longest run this tool takes"),
         (["plant", "--duration", "0"], "must be a positive"),
         (["record", "--duration", "-2"], "must be a positive"),
         (["soak", "--duration", "-5"], "must be a positive"),
@@ -256,6 +258,9 @@ def test_bench_json_is_checked_before_measuring(tmp_path: Path, json_path: str, 
         (["--duration", "0.0001"], "gives 0 tracking sample(s)"),  # before: RMSE 0.0000 written as a result
         (["--duration", "0.05"], "an RMSE needs at least 10"),
         (["--controllers", ","], "--controllers is empty"),
+        (["--valves", "100000000"], "beyond the largest campaign"),  # before: a MemoryError traceback
+        (["--duration", "1e4"], "per valve is beyond 600 s"),
+        (["--chunk", "1000"], "must be a multiple of 256"),
     ],
 )
 def test_bad_campaign_options(tmp_path: Path, extra: list[str], expected: str) -> None:

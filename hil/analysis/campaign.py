@@ -41,6 +41,10 @@ MIN_SAMPLES = 10
 """Fewest tracking samples (one per ECU period after the first) an RMSE is computed from; fewer is refused."""
 MIN_DURATION = (MIN_SAMPLES * ECU_EVERY + 1) * TICK  #: the shortest --duration that gives MIN_SAMPLES [s]
 CHUNK = 4096  #: valves per task (a multiple of BLOCK); the results do not depend on it
+MAX_VALVES = 10_000_000
+"""Most valves of one campaign: the per-valve results are 8 bytes x controllers each (rmse.npy, and in memory for
+a Python caller), about 2 hours per controller here at 5e6 valve-steps/s; more is several campaigns."""
+MAX_CAMPAIGN_DURATION_S = 600.0  #: longest simulated time per valve
 
 
 def samples(duration: float, tick: float = TICK) -> int:
@@ -236,12 +240,18 @@ def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float 
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ConfigError(f"--valves must be at least 1, got {n}")
+    if n > MAX_VALVES:
+        raise ConfigError(f"--valves {n} is beyond the largest campaign this tool runs ({MAX_VALVES}); run several "
+                          "with different --seed values")
     if not controllers:
         raise ConfigError("--controllers is empty; give at least one, e.g. --controllers smc-lpd")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
         raise ConfigError(f"--seed {seed} must be a non-negative integer below 2**63")
     if not (math.isfinite(duration) and duration > 0):
         raise ConfigError(f"--duration {duration} must be a positive, finite number of seconds, e.g. --duration 6")
+    if duration > MAX_CAMPAIGN_DURATION_S:
+        raise ConfigError(f"--duration {duration:g} s per valve is beyond {MAX_CAMPAIGN_DURATION_S:g} s (the "
+                          "tracking scenario is 6 s long); give --duration 6")
     if samples(duration) < MIN_SAMPLES:
         raise ConfigError(f"--duration {duration} s gives {samples(duration)} tracking sample(s) (one per 10 ms "
                           f"ECU period); an RMSE needs at least {MIN_SAMPLES}: give --duration {MIN_DURATION:g} "

@@ -159,11 +159,18 @@ def fault_schedule(args: argparse.Namespace, dbc: str | None) -> Any:
     return FaultSchedule.load(path, Codec(load_database(dbc)))
 
 
+MAX_DURATION_S = 7 * 86400.0
+"""The longest --duration any command takes: a week (a soak's log at 1 kHz grows by about 4 GB a day)."""
+
+
 def positive_duration(value: float | None, default: float | None) -> float | None:
     if value is None:
         return default
     if not (math.isfinite(value) and value > 0):
         raise ConfigError(f"--duration {value} must be a positive number of seconds, e.g. --duration 6")
+    if value > MAX_DURATION_S:
+        raise ConfigError(f"--duration {value:g} s is beyond the longest run this tool takes ({MAX_DURATION_S:g} s, "
+                          "a week); run it in parts")
     return value
 
 
