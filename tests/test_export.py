@@ -18,11 +18,13 @@ import cantools
 import numpy as np
 import pytest
 
+from hil import restore_asammdf
 from hil.analysis.export import export_log
 from hil.cli import main
 from hil.wire.dbcfile import default_dbc_path
 
-asammdf = pytest.importorskip("asammdf")
+restore_asammdf()  # hil hides asammdf from python-can's import (hil/__init__.py); this test reads MF4 with it
+import asammdf  # noqa: E402  (a dependency of the package: missing, the test must fail, not skip)
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}

@@ -250,6 +250,9 @@ def _write_mf4(tmp: Path, log: Log, frames: _Frames, dbc: tuple[str, bytes] | No
     import logging
     from datetime import UTC, datetime
 
+    from hil import restore_asammdf
+
+    restore_asammdf()  # hil hides it from python-can's import (hil/__init__.py)
     from asammdf import MDF, Signal, Source
     from asammdf.blocks.v4_blocks import SourceInformation
     from asammdf.blocks.v4_constants import BUS_TYPE_CAN, SOURCE_BUS
