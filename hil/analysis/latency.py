@@ -57,7 +57,7 @@ from hil.analysis.rtloop import rt_loop
 from hil.errors import BusError
 from hil.run.children import child_setup
 from hil.run.protocol import ChildMessage, Kind, Signals, wait_for
-from hil.run.settings import START_DELAY_S
+from hil.run.settings import FRESH_WAIT_S, START_DELAY_S
 from hil.sim.kernel import Schedule
 from hil.wire import e2e
 from hil.wire.codec import Codec, load_database
@@ -231,6 +231,7 @@ def _node_child(
             else:
                 bus = StampingBus(raw, {command_id}, {pressures_id}, answer_of=pressures_id)
                 node = EcuNode(bus, codec, sc.channels, controller, table=table)
+                node.fresh_wait_s = FRESH_WAIT_S  # as hil run's ECU
                 period, offset, margin = Schedule.from_codec(codec).ecu_period, ecu_offset_ns, ecu_margin_s
             q.put(ChildMessage(Kind.READY, role, os.getpid(), None))
             while not go.wait(0.2):
@@ -239,6 +240,9 @@ def _node_child(
             loop = PeriodicLoop(period, spin_margin_s=margin, name=role)
             steps = array("q")
             clock = time.perf_counter_ns
+            # the nodes' time base as hil run sets it (hil.run.children): t = 0 at start_ns, on the wall clock that
+            # the local bus stamps received frames with
+            node.epoch = time.time() - (time.perf_counter_ns() - int(start_ns.value)) * 1e-9
 
             def work(k: int, t: float) -> None:
                 steps.append(clock())

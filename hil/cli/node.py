@@ -127,6 +127,9 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             node = EcuNode(bus, codec, args.channels, controllers[0], table=table, table_source=table_source,
                            zero_window_s=args.zero_window, monitor=not args.no_monitors,
                            diagnostics=not args.no_diagnostics, params=params)
+            from hil.run.settings import FRESH_WAIT_S
+
+            node.fresh_wait_s = FRESH_WAIT_S
             period = Schedule.from_codec(codec).ecu_period
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
         node.epoch = time.time()

@@ -34,6 +34,7 @@ Safe states:
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections import deque
 from typing import Any
 
@@ -121,7 +122,7 @@ def ecu_side_reception(codec: Codec, period: float, channels: int, extra: tuple[
 class _Rx:
     """One consumed message at a node: its E2E receiver and when its next reception cycle ends."""
 
-    __slots__ = ("name", "frame_id", "receiver", "period", "grace", "next_due", "seen")
+    __slots__ = ("name", "frame_id", "receiver", "period", "grace", "next_due", "seen", "last_stamp")
 
     def __init__(self, name: str, frame_id: int, period: float, grace: float, config: E2EConfig | None,
                  length: int = e2e.FRAME_LENGTH) -> None:
@@ -132,6 +133,7 @@ class _Rx:
         self.grace = grace  #: how late a frame may be before its cycle counts as empty [s]
         self.next_due: float | None = None
         self.seen = False
+        self.last_stamp: float | None = None  #: timestamp of the newest frame used [s since the epoch]
 
 
 STALL_SLACK_S = 0.004
@@ -198,7 +200,11 @@ class Node:
             "rx_not_valid": 0,
             "rx_invalid": 0,
             "own_stalls": 0,
+            "rx_waits_in_vain": 0,
         }
+        #: real time only: how long a node waits after its drain for its sender's frame of this tick (0: never;
+        #: see :meth:`wait_for_frame`)
+        self.fresh_wait_s = 0.0
 
     def cycle_of(self, name: str) -> float:
         """The DBC's cycle time of message ``name`` [s]; ConfigError if the DBC gives it none."""
@@ -264,67 +270,101 @@ class Node:
     def drain(self, t_s: float) -> None:
         """Read every frame waiting on the bus, classify each, and pass usable ones to :meth:`_consume`."""
         recv = self.bus.recv
-        stats = self.stats
-        rxs = self._rx
+        take = self._take
         while True:
             try:
                 msg = recv(0.0)
             except can.CanError:
-                stats["rx_bus_errors"] += 1
+                self.stats["rx_bus_errors"] += 1
                 break
             if msg is None:
                 break
-            stats["rx"] += 1
-            if msg.is_error_frame:
-                stats["rx_error_frames"] += 1
-                self.event(t_s, "ERROR_FRAME")
-                continue
-            if msg.is_remote_frame or msg.is_extended_id:
-                stats["rx_unknown"] += 1
-                self.event(t_s, "UNKNOWN_ID", f"{msg.arbitration_id:#x}", "remote or extended frame")
-                continue
-            rx = rxs.get(msg.arbitration_id)
-            if rx is None:
-                handler = self.raw_handlers.get(msg.arbitration_id)
-                if handler is not None:
-                    handler(msg)
-                    continue
-                if self.codec.name_of(msg.arbitration_id) is None:
-                    stats["rx_unknown"] += 1
-                    if msg.arbitration_id not in SOAK_IDS.values():
-                        self.event(t_s, "UNKNOWN_ID", f"{msg.arbitration_id:#x}")
-                else:
-                    stats["rx_ignored"] += 1  # a DBC message this node does not consume
-                continue
-            data = bytes(msg.data)
-            rx.seen = True
-            receiver = rx.receiver
-            before = receiver.state
-            used = receiver.check(data)
-            st = receiver.status
-            if st is not Status.OK:
-                if st is Status.ERROR:
-                    stats["rx_crc_errors" if len(data) == receiver.length else "rx_decode_errors"] += 1
-                else:
-                    stats[_STATUS_STAT[st]] += 1
-                self.event(t_s, st.value, rx.name)
-            if receiver.state is not before:
-                self.event(t_s, f"{before.value}->{receiver.state.value}", rx.name)
-            if not used:
-                if st in _GOOD:
-                    stats["rx_not_valid"] += 1
-                continue
-            try:
-                _, values = self.codec.decode_si(msg.arbitration_id, data)  # SI from here on
-            except CodecError:  # cannot happen for an 8-byte frame of a known ID; counted if it does
-                stats["rx_decode_errors"] += 1
-                continue
-            self.rx_timestamp = msg.timestamp  # when the bus received it (sender's time in lockstep)
-            if self._consume(rx.name, values, t_s):
-                stats["rx_used"] += 1
-            else:
-                stats["rx_invalid"] += 1
+            take(msg, t_s)
         self._close_cycles(t_s)
+
+    def wait_for_frame(self, t_s: float, frame_id: int, stamped_after: float, wait_s: float) -> bool:
+        """After :meth:`drain`: wait up to ``wait_s`` of wall time for a frame ``frame_id`` stamped at or after
+        ``stamped_after`` [s since the epoch, the frames' timestamps], taking every frame that comes meanwhile as
+        drain does. True when the newest such frame is in. For real-time loops only (it reads the clock): a
+        node in phase with its sender's tick then controls on the sample of this tick, not on the one before,
+        when the bus relays it a few hundred microseconds after the tick began."""
+        rx = self._rx.get(frame_id)
+        if rx is None:
+            return False
+        if rx.last_stamp is not None and rx.last_stamp >= stamped_after:
+            return True
+        deadline = time.perf_counter() + wait_s
+        while True:
+            left = deadline - time.perf_counter()
+            if left <= 0.0:
+                break
+            try:
+                msg = self.bus.recv(left)
+            except can.CanError:
+                self.stats["rx_bus_errors"] += 1
+                break
+            if msg is None:
+                break
+            self._take(msg, t_s)
+            if rx.last_stamp is not None and rx.last_stamp >= stamped_after:
+                return True
+        self.stats["rx_waits_in_vain"] += 1
+        return False
+
+    def _take(self, msg: can.Message, t_s: float) -> None:
+        """One frame from the bus: classify it, pass it through its E2E receiver, hand usable ones to _consume."""
+        stats = self.stats
+        stats["rx"] += 1
+        if msg.is_error_frame:
+            stats["rx_error_frames"] += 1
+            self.event(t_s, "ERROR_FRAME")
+            return
+        if msg.is_remote_frame or msg.is_extended_id:
+            stats["rx_unknown"] += 1
+            self.event(t_s, "UNKNOWN_ID", f"{msg.arbitration_id:#x}", "remote or extended frame")
+            return
+        rx = self._rx.get(msg.arbitration_id)
+        if rx is None:
+            handler = self.raw_handlers.get(msg.arbitration_id)
+            if handler is not None:
+                handler(msg)
+                return
+            if self.codec.name_of(msg.arbitration_id) is None:
+                stats["rx_unknown"] += 1
+                if msg.arbitration_id not in SOAK_IDS.values():
+                    self.event(t_s, "UNKNOWN_ID", f"{msg.arbitration_id:#x}")
+            else:
+                stats["rx_ignored"] += 1  # a DBC message this node does not consume
+            return
+        data = bytes(msg.data)
+        rx.seen = True
+        receiver = rx.receiver
+        before = receiver.state
+        used = receiver.check(data)
+        st = receiver.status
+        if st is not Status.OK:
+            if st is Status.ERROR:
+                stats["rx_crc_errors" if len(data) == receiver.length else "rx_decode_errors"] += 1
+            else:
+                stats[_STATUS_STAT[st]] += 1
+            self.event(t_s, st.value, rx.name)
+        if receiver.state is not before:
+            self.event(t_s, f"{before.value}->{receiver.state.value}", rx.name)
+        if not used:
+            if st in _GOOD:
+                stats["rx_not_valid"] += 1
+            return
+        try:
+            _, values = self.codec.decode_si(msg.arbitration_id, data)  # SI from here on
+        except CodecError:  # cannot happen for an 8-byte frame of a known ID; counted if it does
+            stats["rx_decode_errors"] += 1
+            return
+        self.rx_timestamp = msg.timestamp  # when the bus received it (sender's time in lockstep)
+        if self._consume(rx.name, values, t_s):
+            stats["rx_used"] += 1
+            rx.last_stamp = msg.timestamp
+        else:
+            stats["rx_invalid"] += 1
 
     def _close_cycles(self, t_s: float) -> None:
         """Feed ``check(None)`` for every reception cycle that ended without a frame.

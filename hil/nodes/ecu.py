@@ -316,6 +316,8 @@ class EcuNode(Node):
         self._next_fresh = False
         self._ch_bad_now = [False] * self.n
         self.drain(t_s)
+        if self.fresh_wait_s > 0.0:  # real time: this tick's PlantPressures may still be on its way (Node)
+            self.wait_for_frame(t_s, self._pp.frame_id, self.epoch + t_s - 0.5 * self._pp_period, self.fresh_wait_s)
         self._empty_periods = 0 if self._fresh else self._empty_periods + 1
         self._demand_empty_periods = 0 if self._demand_fresh else self._demand_empty_periods + 1
         faults = 0

@@ -9,3 +9,8 @@ from __future__ import annotations
 ALL_CONTROLLERS = ("pwm", "ol-lpd", "smc", "smc-lpd", "smc-lpd-adaptive")
 START_DELAY_S = 0.3  #: from "everyone connected" to the common start instant [s]
 READY_TIMEOUT_S = 30.0  #: longest wait for a child to report ready [s]
+
+FRESH_WAIT_S = 0.0006
+"""Real time: how long the ECU waits after draining for the PlantPressures frame of its own tick (the local
+bus relays a frame in 0.15-0.3 ms, p99 under 1 ms here): controlling on it rather than on the frame 1 ms older
+takes the sensor-to-valve latency from 2 ms to 1 ms in most periods (docs/performance.md). Lockstep never waits."""
