@@ -6,8 +6,8 @@ one the scalar law gives, to the bit (``tests/test_vector_laws.py`` steps both s
 is built once to check the parameters and to hold them; only its parameters and table are used.
 
 Only what the campaign feeds is covered: the reference's rate is always given (``Measurement.pw_ref_rate``),
-and the temperature is not an input of these laws. ``smc-lpd-adaptive`` (online identification per channel)
-has no vector form; :func:`vector_law` returns None for it and the campaign steps the scalar law per valve.
+and the temperature is not an input of these laws. A law without a vector form here gets None from
+:func:`vector_law`, and the campaign steps the scalar law per valve.
 """
 
 from __future__ import annotations
@@ -147,14 +147,19 @@ class VectorSmcLpd(_VectorSmcBase):
 
     name = "smc-lpd"
 
+    def _line(self, pm: np.ndarray, pw: np.ndarray, ref: float) -> tuple[Any, Any]:
+        """Eq (21)'s line for this step (ecu.smc._SmcLpdBase.line): the table's."""
+        table = self.proto.table  # type: ignore[attr-defined]
+        return table.slope, table.offset
+
     def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
         p = self.p
         e = (pw - ref) / MPA  # eq (23)
         dpw = self._dpw(pw)
         dref = ref_rate / MPA
-        table = self.proto.table  # type: ignore[attr-defined]
+        slope, offset = self._line(pm, pw, ref)
         S = self._surface(pw, e)
-        slope_mpa = table.slope * MPA
+        slope_mpa = slope * MPA
         deriv = self.proto.derivative_sign * p["d_gain"] * (dref - dpw) / p["lam"]  # type: ignore[attr-defined]
         hold = (pm - (ref if p["ff_ref"] else pw)) / MPA
         if p["lead_s"] > 0.0:
@@ -162,8 +167,107 @@ class VectorSmcLpd(_VectorSmcBase):
             h.append(pm.copy())
             dpm = (h[-1] - h[0]) / MPA / (self.T * (len(h) - 1)) if len(h) > 1 else np.zeros(self.n)
             hold = hold + p["lead_s"] * (dpm - dref)
-        i_eq = slope_mpa * (deriv + hold) + table.offset  # eq (27)
+        i_eq = slope_mpa * (deriv + hold) + offset  # eq (27)
         return self._finish(i_eq + p["k"] * S)  # eq (29)
+
+
+class VectorSmcLpdAdaptive(VectorSmcLpd):
+    """`smc-lpd-adaptive` (ecu.adaptive.SmcLpdAdaptive): eq (21)'s line identified per channel, over arrays."""
+
+    name = "smc-lpd-adaptive"
+
+    def reset(self) -> None:
+        super().reset()
+        n = self.n
+        table = self.proto.table  # type: ignore[attr-defined]
+        slope, offset = table.slope, table.offset
+        b = 1.0 / (slope * MPA)
+        self._a = np.full(n, -offset * b)
+        self._b = np.full(n, b)
+        p0 = self.p["p0"]
+        self._P = [np.full(n, p0), np.zeros(n), np.zeros(n), np.full(n, p0 * 1e4)]  # P00, P01, P10, P11
+        self.samples = np.zeros(n, dtype=int)
+        self._slope = np.full(n, slope)
+        self._offset = np.full(n, offset)
+        self._hist: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque(maxlen=int(self.p["id_window"]) + 1)
+        self._i_prev = np.full(n, -1.0)  # the scalar law's "no period yet"
+
+    def _line(self, pm: np.ndarray, pw: np.ndarray, ref: float) -> tuple[Any, Any]:
+        before_s, before_o = self._slope, self._offset
+        self._identify(pm, pw)
+        changed = (self._slope != before_s) | (self._offset != before_o)
+        gain = self.p["k"] * self.p["lam"]
+        if gain > 0.0 and changed.any():  # bumpless, as SmcLpdAdaptive.line
+            dp = np.maximum(pm - ref, 0.0)
+            di = (self._offset - before_o) + (self._slope - before_s) * dp
+            self.integral = np.where(changed, self.integral - di / gain, self.integral)
+        return self._slope, self._offset
+
+    def _identify(self, pm: np.ndarray, pw: np.ndarray) -> None:
+        p = self.p
+        h = self._hist
+        h.append((pw.copy(), pm.copy(), self._i_prev.copy()))
+        if len(h) < (h.maxlen or 0):
+            return
+        currents = [c for _, _, c in h][1:]
+        lo = currents[0]
+        hi = currents[0]
+        total = currents[0]  # summed left to right, as Python's sum() does
+        for c in currents[1:]:
+            lo = np.minimum(lo, c)
+            hi = np.maximum(hi, c)
+            total = total + c
+        i = total / len(currents)
+        span = self.T * (len(h) - 1)
+        rise = (h[-1][0] - h[0][0]) / MPA / span
+        dp = (pm - pw) / MPA
+        ok = (lo > 0.0) & ~((hi - lo) > p["id_di_mA"] * 1.0e-3)  # energised, at a steady current
+        ok &= ~(rise < p["id_rise_MPa_s"]) & ~(dp < p["id_drop_MPa"])  # the wheel rises through a standing drop
+        if ok.any():
+            self._rls(ok, i, dp)
+
+    def _rls(self, ok: np.ndarray, i: np.ndarray, dp: np.ndarray) -> None:
+        p = self.p
+        lam = p["forget"]
+        a, b = self._a, self._b
+        P00, P01, P10, P11 = self._P
+        Pphi0 = P00 * 1.0 + P01 * i
+        Pphi1 = P10 * 1.0 + P11 * i
+        denom = lam + 1.0 * Pphi0 + i * Pphi1
+        k0 = Pphi0 / denom
+        k1 = Pphi1 / denom
+        err = dp - (a + b * i)
+        a2, b2 = a + k0 * err, b + k1 * err
+        N00 = (P00 - k0 * Pphi0) / lam
+        N01 = (P01 - k0 * Pphi1) / lam
+        N10 = (P10 - k1 * Pphi0) / lam
+        N11 = (P11 - k1 * Pphi1) / lam
+        trace = N00 + N11 / 1e4
+        cap = p["trace_max"]
+        over = trace > cap
+        N = [np.where(over, v * cap / np.where(over, trace, 1.0), v) for v in (N00, N01, N10, N11)]
+        self._P = [np.where(ok, new, old) for new, old in zip(N, self._P)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            good = ok & (b2 > 0.0) & np.isfinite(a2) & np.isfinite(b2)
+            slope = 1.0 / (np.where(good, b2, 1.0) * MPA)
+            offset = -a2 / np.where(good, b2, 1.0)
+        table = self.proto.table  # type: ignore[attr-defined]
+        t_slope, t_offset = table.slope, table.offset
+        lo, hi = t_slope * (1.0 - p["bound_frac"]), t_slope * (1.0 + p["bound_frac"])
+        slope = np.minimum(np.maximum(slope, lo), hi)
+        bound = p["bound_mA"] * 1.0e-3
+        offset = np.minimum(np.maximum(offset, t_offset - bound), t_offset + bound)
+        self._slope = np.where(good, slope, self._slope)
+        self._offset = np.where(good, offset, self._offset)
+        bb = 1.0 / (self._slope * MPA)
+        self._a = np.where(good, -self._offset * bb, self._a)
+        self._b = np.where(good, bb, self._b)
+        self.samples = self.samples + good
+
+    def step(self, pm: np.ndarray, pw: np.ndarray, ref: float, ref_rate: float) -> Arrays:
+        mode, cur, duty = super().step(pm, pw, ref, ref_rate)
+        self._i_prev = np.where(mode == int(MODE_CURRENT), cur, 0.0)
+        return mode, cur, duty
 
 
 class VectorSmcLpdPrinted(VectorSmcLpd):
@@ -185,7 +289,8 @@ class VectorSmc(_VectorSmcBase):
 
 
 VECTOR_LAWS: dict[str, type[VectorLaw]] = {
-    cls.name: cls for cls in (VectorPwm, VectorOpenLoopLpd, VectorSmcLpd, VectorSmcLpdPrinted, VectorSmc)
+    cls.name: cls for cls in (VectorPwm, VectorOpenLoopLpd, VectorSmcLpd, VectorSmcLpdAdaptive, VectorSmcLpdPrinted,
+                              VectorSmc)
 }
 
 

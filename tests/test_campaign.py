@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -58,10 +59,20 @@ def test_a_valve_does_not_depend_on_chunks_or_count() -> None:
 
 
 def test_vector_and_scalar_laws_give_the_same_campaign(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The campaign's vectorised laws (ecu.vector) against the scalar laws stepped per valve: equal RMSE."""
+    """The campaign's vectorised laws (ecu.vector) against the scalar laws stepped per valve: equal RMSE (the
+    adaptive law identifies its lines on this scenario, so its vector RLS is compared too)."""
     import hil.analysis.campaign as campaign
 
-    fast = {c: run_chunk(0, 40, c, 2, 1.0) for c in ("pwm", "ol-lpd", "smc", "smc-lpd")}
+    made: list[Any] = []
+
+    def keep(*a: Any, **k: Any) -> Any:
+        made.append(campaign_vector_law(*a, **k))
+        return made[-1]
+
+    campaign_vector_law = campaign.vector_law
+    monkeypatch.setattr(campaign, "vector_law", keep)
+    fast = {c: run_chunk(0, 40, c, 2, 1.0) for c in ("pwm", "ol-lpd", "smc", "smc-lpd", "smc-lpd-adaptive")}
+    assert made[-1].samples.min() > 10  # the adaptive law did identify its lines, so its RLS is compared
     monkeypatch.setattr(campaign, "vector_law", lambda *a, **k: None)
     for c, r in fast.items():
         assert np.array_equal(run_chunk(0, 40, c, 2, 1.0), r), c

@@ -57,10 +57,6 @@ def test_vector_law_is_the_scalar_law_per_element(name: str, gains: dict[str, fl
         assert modes_seen == {0, 1}, "the inputs must drive the law to both Off and Current"
 
 
-def test_adaptive_has_no_vector_form() -> None:
-    assert vector_law("smc-lpd-adaptive", 3) is None
-
-
 def test_the_comparison_sees_a_difference() -> None:
     """A vector law one ulp off in its gain fails the element-wise comparison above."""
     k = make_controller("smc").params["k"]
