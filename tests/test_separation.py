@@ -36,6 +36,12 @@ _BLOCKER = (
     "            raise ImportError(f'the ECU imported {name}: it must know no scenario and no plant')\n"
     "        return None\n"
     "sys.meta_path.insert(0, _Block())\n"
+    # nor may it read them by path: any file under hil/scenarios/ or plant/ opened is a failure
+    f"_FORBIDDEN_DIRS = ({str(ROOT / 'hil' / 'scenarios')!r}, {str(ROOT / 'plant')!r})\n"
+    "def _audit(event, args):\n"
+    "    if event == 'open' and isinstance(args[0], str) and args[0].startswith(_FORBIDDEN_DIRS):\n"
+    "        raise PermissionError(f'the ECU opened {args[0]}: it must know no scenario and no plant')\n"
+    "sys.addaudithook(_audit)\n"
     "from hil.cli import main\n"
     "sys.exit(main(sys.argv[1:]))\n"
 )
@@ -171,3 +177,12 @@ def test_the_import_blocker_can_fail(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=30,
                          env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert res.returncode != 0 and "must know no scenario" in res.stderr
+
+
+def test_the_file_blocker_can_fail(tmp_path: Path) -> None:
+    """Reading a scenario by path, without importing anything, is caught too (a test of the blocker itself)."""
+    toml = ROOT / "hil" / "scenarios" / "tracking.toml"
+    code = _BLOCKER.replace("from hil.cli import main\n", f"open({str(toml)!r})\nfrom hil.cli import main\n")
+    res = subprocess.run([sys.executable, "-c", code, "--help"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=30, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert res.returncode != 0 and "the ECU opened" in res.stderr
