@@ -240,3 +240,22 @@ def test_a_lockstep_run_over_its_own_bus_is_judged_on_that_bus_too() -> None:
     assert judge(_entry(), fast, 4.0, faults=False)[:2] == ("ok", [])
     drops = {**lockstep, "recorder": {"kernel_drops": 3}}
     assert "the recorder's socket dropped 3 frame(s)" in " ".join(judge(_entry(), drops, 4.0, faults=False)[1])
+
+
+def test_a_runs_own_replacements_and_a_plant_restarts_down_time_are_not_held_against_it() -> None:
+    restarted = {**REALTIME, "bus": {"broker": {"frames_dropped": 0, "clients_total": 4}},
+                 "restarts": {"replacements": 1, "schedule_not_kept": [], "plant_down_s": 0.2,
+                              "plant_catch_up_ticks": 30},
+                 "timing": {"mode": "realtime", "plant": {"ticks": 3770, "overruns": 30}}}
+    # 200 frames the plant was down for, 30 its replacement caught up at its start: what the fault does
+    status, problems, skipped = judge(_entry(frames={"PlantPressures": 3770}), restarted, 4.0, faults=True)
+    assert (status, problems) == ("ok", []), problems
+    assert any("200 PlantPressures frames" in s for s in skipped) and any("30 plant deadlines" in s for s in skipped)
+    # a fifth client is still someone else's; frames lost beyond the down time are still lost
+    extra = {**restarted, "bus": {"broker": {"clients_total": 5}}}
+    assert any("the run has 4 (3 and 1 replacement(s))" in p for p in judge(_entry(), extra, 4.0, faults=True)[1])
+    status, problems, _ = judge(_entry(frames={"PlantPressures": 3600}), restarted, 4.0, faults=True)
+    assert status == "degraded" and any("3600 of the 3800" in p for p in problems), problems
+    late = {**restarted, "restarts": {**restarted["restarts"], "schedule_not_kept": ["ecu_restart event 1: late"]}}
+    status, problems, _ = judge(_entry(frames={"PlantPressures": 3770}), late, 4.0, faults=True)
+    assert status == "degraded" and any("restart not as scheduled: ecu_restart event 1" in p for p in problems)

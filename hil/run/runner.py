@@ -14,7 +14,11 @@ ignore SIGINT (blocked while they are spawned, ignored once they run): the runne
 order.
 
 Lockstep run (``--lockstep``): the same :mod:`hil.nodes.base` classes in this process on :mod:`hil.bus.sim`,
-in simulated time (the frames carry simulated timestamps from 0), deterministic for a seed.
+in simulated time (the frames carry simulated timestamps from 0), deterministic for a seed. ``--controller
+all`` runs the controllers in a pool of forked worker processes, one per core; the workers ignore SIGINT and
+SIGTERM (forked with both blocked, ignored before they are unblocked): on Ctrl-C or SIGTERM the runner alone
+stops them (SIGKILL), waits for the pool, and removes what the unfinished controllers had begun to write, so
+every controller sub-folder left is one summary.json lists, finished.
 
 Either way the summary's figures come from the log (:mod:`hil.analysis.report`), not from the nodes' memory.
 """
@@ -23,7 +27,10 @@ from __future__ import annotations
 
 import math
 import os
+import signal
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,7 +38,7 @@ from hil.errors import ConfigError
 from hil.run.buses import BusSpec, resolve_bus
 from hil.run.children import RunOptions
 from hil.run.lockstep import run_lockstep
-from hil.run.outputs import clear_outputs, write_events, write_mf4, write_summary
+from hil.run.outputs import RUN_OUTPUTS, clear_outputs, write_events, write_mf4, write_summary
 from hil.run.realtime import run_realtime
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
@@ -104,6 +111,62 @@ def _lockstep_job(job: tuple[Scenario, str, Path, Any, float, str, RunOptions], 
 
 def _noop(_: int) -> None:
     return None
+
+
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def _pool_worker_setup() -> None:
+    """A lockstep pool worker ignores Ctrl-C and SIGTERM: the runner decides (it was forked with them blocked)."""
+    for sig in _STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+
+
+@contextmanager
+def _stop_signals_blocked() -> Iterator[None]:
+    """SIGINT and SIGTERM held pending (not lost) in the block: children forked in it start with them blocked,
+    and a shutdown in it is not cut short; a pending one is raised right after."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _stop_pool(pool: Any) -> None:
+    """End a process pool now: kill its workers (they ignore SIGTERM by design), then wait for the pool."""
+    with _stop_signals_blocked():
+        workers = list((getattr(pool, "_processes", None) or {}).values())
+        for w in workers:
+            if w.is_alive():
+                w.kill()
+        pool.shutdown(wait=True, cancel_futures=True)
+        for w in workers:
+            w.join(5.0)
+
+
+def _remove_unlisted(out: Path, names: list[str], listed: dict[str, Any]) -> list[str]:
+    """Remove what the controllers not in the summary began to write in their sub-folders (only the files a run
+    writes; a folder only when empty afterwards); returns what was removed."""
+    removed = []
+    for name in names:
+        d = out / name
+        if name in listed or not d.is_dir():
+            continue
+        for f in [*(d / n for n in RUN_OUTPUTS), *d.glob("faults*.jsonl"), *d.glob(".summary.json.tmp")]:
+            if f.exists() or f.is_symlink():
+                f.unlink()
+                removed.append(str(f))
+        if not any(d.iterdir()):
+            d.rmdir()
+    return removed
+
+
+def _plant_down_lockstep(faults: Any, end_s: float) -> float:
+    """Seconds the plant is down for its restarts in simulated time: each restart's ``down``, within the run."""
+    return sum(max(0.0, min(f.at + f.down, end_s) - f.at) for _, f in faults.restarts()
+               if f.kind == "plant_restart" and f.at < end_s)
 
 
 def _safe_analyse(sc: Scenario, name: str, run_dir: Path, info: dict[str, Any], mode: str,
@@ -191,6 +254,10 @@ def run(
     def record(name: str, entry: dict[str, Any] | None, info: dict[str, Any], extra: list[str]) -> None:
         if mf4 and entry is not None:  # from the log the entry was read from; a failure degrades the run
             write_mf4(entry, dbc_path)
+        if faults is not None and "restarts" not in info and (info.get("timing") or {}).get("mode") != "realtime":
+            down = _plant_down_lockstep(faults, sc.node_time(duration))  # simulated time: exactly as scheduled
+            if down:
+                info = {**info, "restarts": {"plant_down_s": down}}
         status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
                                                   duration, faults is not None and bool(faults.faults),
                                                   rates=verdict.rates_of(codec), standstill=sc.standstill())
@@ -216,8 +283,11 @@ def run(
             import multiprocessing
 
             ctx = multiprocessing.get_context("fork")
-            with concurrent.futures.ProcessPoolExecutor(min(len(jobs), os.cpu_count() or 1),
-                                                        mp_context=ctx) as pool:
+            pool = concurrent.futures.ProcessPoolExecutor(min(len(jobs), os.cpu_count() or 1), mp_context=ctx,
+                                                          initializer=_pool_worker_setup)
+            try:
+                with _stop_signals_blocked():  # the workers are forked here (all of them, with "fork")
+                    pool.submit(_noop, 0)
                 list(pool.map(_noop, range(len(jobs))))  # start the workers before the clock
                 sim0 = time.perf_counter()
                 futures = {pool.submit(_lockstep_job, j, dbc_path): j for j in jobs}
@@ -232,6 +302,13 @@ def run(
                     sim_wall = time.perf_counter() - sim0
                     for fut in futures:
                         fut.cancel()
+            except BaseException:
+                _stop_pool(pool)  # nothing of the pool runs on after the summary is written
+                removed = _remove_unlisted(out, [j[1] for j in jobs], summary["controllers"])
+                if removed:
+                    summary["unfinished_outputs_removed"] = removed
+                raise
+            pool.shutdown(wait=True)
             # the summary lists controllers in the order asked for, whatever order they finished in
             summary["controllers"] = {j[1]: summary["controllers"][j[1]] for j in jobs}
         elif lockstep:

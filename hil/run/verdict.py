@@ -12,7 +12,10 @@ sensor frame stream has a gap longer than one ECU period, the plant missed more 
 outside the DBC, extra bus clients, a flooding client), the broker or the recorder's kernel socket dropped
 frames, a receiver saw frames
 lost, repeated, out of sequence or corrupted, or the ECU went to its safe state. With a fault schedule the
-last group is what the faults are for, so those checks are left out (and the summary says so).
+last group is what the faults are for, so those checks are left out (and the summary says so). So are the
+PlantPressures frames a plant restart removes by design (the plant's down time, as the runner measured it) and
+the deadlines its replacement's loop catches up at its start; a run's own replacement processes are clients of
+its bus, not someone else's; a restart the run could not carry out when scheduled degrades it.
 """
 
 from __future__ import annotations
@@ -82,9 +85,19 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
     run_s = standstill + duration  # the rig's standstill comes before the scenario's duration
     expected = int(round(run_s * expected_hz.get("PlantPressures", 1000.0)))
     got = int(frames.get("PlantPressures", 0))
+    restarts = info.get("restarts") or {}
+    removed = min(expected, int(round(float(restarts.get("plant_down_s", 0.0) or 0.0)
+                                      * expected_hz.get("PlantPressures", 1000.0))))
+    if removed:
+        skipped.append(f"the {removed} PlantPressures frames of the {restarts['plant_down_s']:.3f} s the plant was "
+                       "down for its restarts (of the frames the log must hold)")
+    expected_all, expected = expected, expected - removed
     if expected > 0:
         frac = got / expected
         msg = f"the log holds {got} of the {expected} PlantPressures frames of a {run_s:g} s run ({frac:.1%})"
+        if removed:
+            msg = (f"the log holds {got} of the {expected} PlantPressures frames of a {run_s:g} s run outside the "
+                   f"plant's restarts ({frac:.1%}; {expected_all} with them)")
         if frac < MIN_FRACTION_FAILED:
             failed.append(msg)
         elif frac < MIN_FRACTION:
@@ -143,10 +156,16 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
     drops = int((info.get("recorder") or {}).get("kernel_drops", 0) or 0)
     if drops:
         degraded.append(f"the recorder's socket dropped {drops} frame(s): its receive queue overran (kernel count)")
+    for late in restarts.get("schedule_not_kept", []) or []:
+        degraded.append(f"restart not as scheduled: {late}")
     if realtime:
         plant = timing.get("plant", {})
         ticks = max(1, int(plant.get("ticks", 0) or expected))
         over = int(plant.get("overruns", 0) or 0)
+        catch_up = min(over, int(restarts.get("plant_catch_up_ticks", 0) or 0))
+        if catch_up:  # the replacement's loop starts behind its first tick (its start-up) and catches up
+            skipped.append(f"the {catch_up} plant deadlines the restarted plant caught up at its start")
+            over -= catch_up
         if over > MAX_OVERRUN_FRACTION * (ticks + over):
             degraded.append(f"the plant missed {over} of its {ticks + over} deadlines, ran {ticks} (limit "
                             f"{MAX_OVERRUN_FRACTION:.1%})")
@@ -155,8 +174,11 @@ def judge(entry: dict[str, Any] | None, info: dict[str, Any], duration: float, f
         if broker.get("frames_dropped"):
             degraded.append(f"the local bus dropped {broker['frames_dropped']} frame(s)")
         clients = broker.get("clients_total")
-        if clients is not None and clients > expected_clients:
-            degraded.append(f"{clients} clients joined the local bus; the run has {expected_clients}: "
+        own = expected_clients + int(restarts.get("replacements", 0) or 0)  # and its replacement processes
+        if clients is not None and clients > own:
+            whose = f" ({expected_clients} and {own - expected_clients} replacement(s))" if own > expected_clients \
+                else ""
+            degraded.append(f"{clients} clients joined the local bus; the run has {own}{whose}: "
                             "someone else was on it")
         for flood in (broker.get("floods", []) or []) if realtime else []:  # lockstep runs faster on purpose
             degraded.append(f"a client flooded the local bus: {flood.get('client')} at {flood.get('frames_per_s')} "
