@@ -13,7 +13,7 @@ from pathlib import Path
 
 from core.errors import ConfigError
 
-__all__ = ["out_dir", "out_file", "read_regular"]
+__all__ = ["cut_to_whole_lines", "lock_out_dir", "out_dir", "out_file", "read_regular", "unlock_out_dir"]
 
 
 def read_regular(p: Path, what: str, limit: int, error: type[Exception]) -> bytes:
@@ -117,3 +117,96 @@ def out_file(path: str | os.PathLike[str], option: str) -> Path:
     if not existed:
         p.unlink(missing_ok=True)
     return p
+
+
+def cut_to_whole_lines(fd: int) -> int:
+    """Cut the file open on ``fd`` back to the end of its last complete line (a write that filled the disk
+    leaves half a line); returns the number of lines it keeps. Reads backwards for the last newline, then counts
+    newlines in 1 MiB chunks, so the memory used does not grow with the file."""
+    size = os.fstat(fd).st_size
+    end = size
+    while end > 0:
+        start = max(0, end - (1 << 16))
+        chunk = os.pread(fd, end - start, start)
+        i = chunk.rfind(b"\n")
+        if i >= 0:
+            end = start + i + 1
+            break
+        end = start
+    if end != size:
+        os.ftruncate(fd, end)
+    lines = 0
+    pos = 0
+    while pos < end:
+        chunk = os.pread(fd, min(1 << 20, end - pos), pos)
+        if not chunk:
+            break
+        lines += chunk.count(b"\n")
+        pos += len(chunk)
+    return lines
+
+
+LOCK_NAME = ".hil-lock"  #: the file in an output folder whose flock a run holds while it writes there
+_held_locks: dict[str, int] = {}  #: folder (resolved) -> descriptor of its lock file, in this process
+
+
+def lock_out_dir(out: Path, option: str = "--out") -> None:
+    """Hold an exclusive, non-blocking ``flock`` on ``out/.hil-lock`` for this process until
+    :func:`unlock_out_dir` (or the process's end: the kernel releases it, even after SIGKILL). A folder another
+    process holds is a one-line :class:`ConfigError` naming that process. The file stays (removing a lock file
+    while others may have it open would let two runs hold two locks); it holds the holder's pid."""
+    import fcntl
+
+    key = str(out.resolve())
+    if key in _held_locks:
+        return  # this process holds it already (an earlier run here that ended without releasing it)
+    path = out / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+    except OSError as err:
+        raise ConfigError(f"{option} {out}: cannot create the lock file {path} ({err.strerror or err}); "
+                          "choose another folder") from err
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as err:
+        os.close(fd)
+        import errno
+
+        if err.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            raise ConfigError(f"{option} {out}: cannot lock {path} ({err.strerror or err}); choose another "
+                              "folder") from err
+        holder = _lock_holder(path)
+        raise ConfigError(f"{option} {out}: another hil run is writing into it (pid {holder}); choose another "
+                          "folder or wait") from None
+    try:  # who holds it, for the message of the run that finds it locked; best effort (a full disk)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError:
+        pass
+    _held_locks[key] = fd
+
+
+def _lock_holder(path: Path) -> str:
+    """The pid written in a lock file (the holder writes it right after locking: wait a moment for it)."""
+    import time
+
+    for _ in range(20):
+        try:
+            text = path.read_text(encoding="ascii", errors="replace").strip()
+        except OSError:
+            text = ""
+        if text.isdigit():
+            return text
+        time.sleep(0.01)
+    return "unknown"
+
+
+def unlock_out_dir(out: Path) -> None:
+    """Release this process's lock on ``out`` (nothing if it holds none)."""
+    fd = _held_locks.pop(str(out.resolve()), None)
+    if fd is not None:
+        try:
+            os.ftruncate(fd, 0)  # no stale pid for the next run's message
+        except OSError:
+            pass
+        os.close(fd)  # closing the last descriptor releases the flock

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -54,13 +55,10 @@ def cmd_record(args: argparse.Namespace) -> int:
         end = None if duration is None else time.monotonic() + duration
         from hil.bus.local import dead_reason
 
-        try:
-            from hil.nodes.recorder import CandumpWriter
-            writer = CandumpWriter(str(out), channel="vcan0")
-        except OSError as err:
-            raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
+        writer, keep = _open_log(out)
         rec = RecorderNode(bus, writer)
         failure: HilError | None = None
+        write_error: OSError | None = None
         try:
             while end is None or time.monotonic() < end:
                 rec.drain(0.1)
@@ -68,21 +66,20 @@ def cmd_record(args: argparse.Namespace) -> int:
             pass
         except can.CanError as err:
             failure = BusError(f"recording stopped after {rec.frames} frames: {dead_reason(bus) or err}")
-        except OSError as err:  # a full disk: what was written stays readable, whole lines but perhaps the last
-            failure = ConfigError(f"--out {out}: writing the log failed after {rec.frames} frames received "
-                                  f"({err.strerror or err}); the file keeps what was written before (the last "
-                                  "line may be cut); free space or choose another --out")
+        except OSError as err:  # a full disk: the log is cut back to whole lines below
+            write_error = err
         finally:
-            try:
-                writer.stop()
-            except OSError as err:
-                failure = failure or ConfigError(f"--out {out}: the log could not be completed ({err.strerror or err})")
+            write_error = _close_log(writer, write_error)
+            if write_error is not None:  # the log is cut back whatever else went wrong; the first failure is said
+                failure = failure or _write_failure(out, keep, write_error, f" after {rec.frames} frames received")
+            if keep >= 0:
+                os.close(keep)
         from hil.bus.kernel import socket_drops
 
         drops = socket_drops(bus)
-    print(f"{rec.frames} frames received -> {out}", file=sys.stderr)
     if failure is not None:
         raise failure
+    print(f"{rec.frames} frames received -> {out}", file=sys.stderr)
     if drops:
         print(f"the socket's receive queue overran: the kernel dropped {drops} frame(s) this recorder never saw; "
               "the log has holes (a faster disk, or a larger net.core.rmem_default, helps)", file=sys.stderr)
@@ -107,11 +104,7 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
 
     sched = Schedule.from_codec(Codec(load_database(dbc_path(args))))
     with open_bus(spec.kwargs, connect_timeout=args.connect_timeout) as bus:
-        try:
-            from hil.nodes.recorder import CandumpWriter
-            writer = CandumpWriter(str(out), channel="vcan0")
-        except OSError as err:
-            raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
+        writer, keep = _open_log(out)
 
         def write(msg: can.Message) -> None:
             msg.channel = None
@@ -124,19 +117,20 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
                     fingerprint=dbc_fingerprint(args.dbc), role="recorder")
         print(f"recording a lockstep run on {spec.describe()} -> {out}; start the rig and the ECU now",
               file=sys.stderr, flush=True)
+        write_error: OSError | None = None
         try:
             frames = record_lockstep(link, write, sched.every, start_timeout=float("inf"), flush=writer.file.flush)
         except can.CanError as err:
             raise BusError(f"recording stopped: the bus failed ({err}); the log keeps what came before") from err
-        except OSError as err:  # a full disk: what was written stays readable
-            raise ConfigError(f"--out {out}: writing the log failed ({err.strerror or err}); the file keeps what "
-                              "was written before (the last line may be cut); free space or choose another --out"
-                              ) from err
+        except OSError as err:  # a full disk: the log is cut back to whole lines below
+            write_error = err
         finally:
-            try:
-                writer.stop()
-            except OSError:
-                pass
+            write_error = _close_log(writer, write_error)
+            failure = None if write_error is None else _write_failure(out, keep, write_error, "")
+            if keep >= 0:
+                os.close(keep)
+        if failure is not None:
+            raise failure from write_error
         from hil.bus.kernel import socket_drops
 
         drops = socket_drops(bus)
@@ -150,3 +144,47 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
               "has holes", file=sys.stderr)
         return 1
     return 0
+
+
+def _open_log(out: Path) -> tuple[Any, int]:
+    """The candump writer on ``out`` and a second descriptor of the same file, opened for reading and writing, kept
+    to repair the log after the writer failed (the writer's own is write-only, and closed by then); -1 where the
+    file cannot be opened so."""
+    from hil.nodes.recorder import CandumpWriter
+
+    try:
+        writer = CandumpWriter(str(out), channel="vcan0")
+    except OSError as err:
+        raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
+    try:  # the writer's descriptor is write-only: this one can read the tail back
+        keep = os.open(out, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
+    except OSError:  # a write-only file or device: it cannot be repaired, only written
+        keep = -1
+    return writer, keep
+
+
+def _close_log(writer: Any, error: OSError | None) -> OSError | None:
+    """Flush and close the writer; returns the first write error (the one given, or the close's own)."""
+    try:
+        writer.stop()  # after a failed write this flushes the rest again, fails again and still closes the file
+    except OSError as err:
+        return error or err
+    return error
+
+
+def _write_failure(out: Path, keep: int, err: OSError, when: str) -> ConfigError:
+    """The one-line error of a log that could not be written (a full disk), after cutting the file back to its
+    last whole line: a write that fills the disk stops in the middle of a line, and a cut line is no frame."""
+    from hil.files import cut_to_whole_lines
+
+    why = err.strerror or str(err)
+    try:
+        if keep < 0:
+            raise OSError(9, "not open for reading")
+        lines = cut_to_whole_lines(keep)
+    except OSError as cut:
+        return ConfigError(f"--out {out}: writing the log failed{when} ({why}), and its last line could not be cut "
+                           f"back ({cut.strerror or cut}): the last line may be incomplete; free space or choose "
+                           "another --out")
+    return ConfigError(f"--out {out}: writing the log failed{when} ({why}); the file keeps the first {lines} "
+                       "frames, whole lines (what came after is lost); free space or choose another --out")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
@@ -13,6 +14,7 @@ from hil.errors import HilError
 from hil.run.buses import open_bus
 from hil.run.outputs import node_report
 from hil.run.protocol import ChildMessage, Kind
+from hil.run.settings import FRESH_WAIT_S
 from hil.sim.kernel import Schedule
 
 if TYPE_CHECKING:  # the ECU's code path imports this module; it must not load the scenarios
@@ -92,6 +94,7 @@ def node_main(
                     node.sensor_hook = SensorFaults(schedule.sensor(), inj, schedule.seed)
             else:
                 node = EcuNode(bus, codec, sc.channels, controller, table=table, params=opts.params)
+                node.fresh_wait_s = FRESH_WAIT_S
             node.soak = opts.soak
             if activate is None:
                 q.put(ChildMessage(Kind.READY, role, os.getpid(), None))
@@ -164,20 +167,33 @@ def recorder_main(bus_kw: dict[str, Any], log_path: str, q: Any, stop: Any,
             writer = CandumpWriter(log_path, channel="vcan0")
             rec = RecorderNode(bus, writer, (checker,) if checker is not None else ())
             try:
-                q.put(ChildMessage(Kind.READY, "recorder", os.getpid(), None))
-                flushed = time.monotonic()
-                while not stop.is_set() and not orphaned(parent):
-                    rec.drain(0.05)
-                    if time.monotonic() - flushed >= FLUSH_EVERY_S:
-                        rec.flush()  # a recorder killed outright loses at most this interval
-                        flushed = time.monotonic()
-                idle_since = end_by = time.monotonic()
-                end_by += 2.0  # bounded: a client that floods the bus must not keep the recorder draining
-                while time.monotonic() - idle_since < 0.3 and time.monotonic() < end_by:  # still in flight
-                    if rec.drain(0.05):
-                        idle_since = time.monotonic()
-            finally:
-                writer.stop()  # flushes and closes the log
+                try:
+                    q.put(ChildMessage(Kind.READY, "recorder", os.getpid(), None))
+                    flushed = time.monotonic()
+                    while not stop.is_set() and not orphaned(parent):
+                        rec.drain(0.05)
+                        if time.monotonic() - flushed >= FLUSH_EVERY_S:
+                            rec.flush()  # a recorder killed outright loses at most this interval
+                            flushed = time.monotonic()
+                    idle_since = end_by = time.monotonic()
+                    end_by += 2.0  # bounded: a client that floods the bus must not keep the recorder draining
+                    while time.monotonic() - idle_since < 0.3 and time.monotonic() < end_by:  # still in flight
+                        if rec.drain(0.05):
+                            idle_since = time.monotonic()
+                finally:
+                    if not writer.file.closed:
+                        writer.stop()  # flushes and closes the log
+            except OSError:  # a full disk: the last write stopped mid-line; cut the log back to whole lines
+                from hil.files import cut_to_whole_lines
+
+                with contextlib.suppress(OSError):
+                    writer.file.close()
+                fd = os.open(log_path, os.O_RDWR)
+                try:
+                    cut_to_whole_lines(fd)
+                finally:
+                    os.close(fd)
+                raise
             from hil.bus.kernel import socket_drops
 
             drops = socket_drops(bus)

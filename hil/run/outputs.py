@@ -98,7 +98,14 @@ def write_mf4(entry: dict[str, Any], dbc: str | None) -> None:
 
 
 def clear_outputs(out: Path, controllers: list[str]) -> list[str]:
-    """Remove what an earlier run left in ``out`` (its files and its per-controller folders); returns them."""
+    """Remove what an earlier run left in ``out`` (its files and its per-controller folders); returns them.
+
+    Takes the folder's lock first (:func:`hil.files.lock_out_dir`, released by the run's last
+    :func:`write_summary`): a second run into a folder a run is writing into ends here, before it touches
+    anything, with one line naming the first run's pid."""
+    from hil.files import lock_out_dir
+
+    lock_out_dir(out)
     removed = []
     for d in [out, *[out / c for c in sorted({*ALL_CONTROLLERS, *controllers})]]:
         if not d.is_dir():
@@ -116,15 +123,68 @@ def clear_outputs(out: Path, controllers: list[str]) -> list[str]:
     return removed
 
 
-def write_summary(out: Path, summary: dict[str, Any]) -> None:
-    """summary.json, atomically (temp file + rename): a reader sees the old file or the whole new one."""
-    from hil.errors import ConfigError as _CE
+#: a file of this size is held back beside summary.json while a run goes on, so that a run that filled the disk can
+#: still write its verdict (the final summary of a run is 15-70 kB)
+RESERVE_NAME = ".hil-summary-reserve"
+RESERVE_BYTES = 128 * 1024
 
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    """summary.json, atomically (temp file + rename): a reader sees the old file or the whole new one.
+
+    The first summary of a run (status "running") also holds back :data:`RESERVE_BYTES` on the disk; a later one
+    that finds the disk full gives that space up and is written into it, then says so as a one-line
+    :class:`~hil.errors.ConfigError` (a full disk is exit status 2). The last summary of a run (any other status),
+    or one that cannot be written, ends the run's hold on the folder: the reserve goes and the lock is released.
+    """
+    import errno
+
+    from hil.errors import ConfigError as _CE
+    from hil.files import unlock_out_dir
+
+    reserve = out / RESERVE_NAME
+    done = summary.get("status") != "running"
+    try:
+        try:
+            _write_json(out, summary)
+        except OSError as err:
+            if err.errno != errno.ENOSPC or not reserve.exists():
+                raise _CE(f"{out / 'summary.json'}: cannot write the summary ({err.strerror or err}); "
+                          "free space or choose another --out") from err
+            reserve.unlink()
+            try:
+                _write_json(out, summary)
+            except OSError as again:
+                raise _CE(f"{out / 'summary.json'}: cannot write the summary ({again.strerror or again}), not even "
+                          "into the space held back for it; free space or choose another --out") from again
+            raise _CE(f"{out / 'summary.json'}: the disk is full ({err.strerror or err}); the summary (status "
+                      f"{summary.get('status')}) was written into the space held back for it; free space or "
+                      "choose another --out") from err
+        if not done and not reserve.exists():
+            _hold_back(reserve)
+    except BaseException:
+        done = True  # the run does not go on after a summary it could not write
+        raise
+    finally:
+        if done:
+            reserve.unlink(missing_ok=True)
+            unlock_out_dir(out)
+
+
+def _write_json(out: Path, summary: dict[str, Any]) -> None:
     tmp = out / ".summary.json.tmp"
     try:
         tmp.write_text(json.dumps(summary, indent=2) + "\n")
         os.replace(tmp, out / "summary.json")
-    except OSError as err:
+    except OSError:
         tmp.unlink(missing_ok=True)
-        raise _CE(f"{out / 'summary.json'}: cannot write the summary ({err.strerror or err}); "
-                  "free space or choose another --out") from err
+        raise
+
+
+def _hold_back(reserve: Path) -> None:
+    """Write the reserve file; a disk too full for it already is no error (the run finds out soon enough)."""
+    try:
+        with open(reserve, "wb") as fh:
+            fh.write(bytes(RESERVE_BYTES))
+    except OSError:
+        reserve.unlink(missing_ok=True)

@@ -1,0 +1,139 @@
+"""A full disk (README, the verdict table: "a full disk" is exit status 2): one line ``error: ...`` on stderr,
+exit status 2, the log left readable (whole lines), and for `hil run` the summary written if at all possible.
+
+The disk is a real one: a 200 kB tmpfs mounted under the test's temporary folder (root only; the tests skip
+saying why where it cannot be mounted) and unmounted after the test. Every candump line of these runs is 49
+bytes and 200 kB is not a multiple of 49, so a writer that stops where the disk ends leaves half a line.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+import pytest
+from support import marked_pids
+
+from hil.analysis.log import load_log
+from hil.bus.local import Broker, LocalBus
+
+ROOT = Path(__file__).resolve().parents[1]
+SIZE = "200k"
+LINE = re.compile(rb"\(\d+\.\d{6}\) vcan0 [0-9A-F]{3}#[0-9A-F]*( [RT])?\n")
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 200 kB tmpfs, mounted for the test and unmounted after it."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root; run as root to test a full disk")
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={SIZE}", "tmpfs", str(mnt)], capture_output=True,
+                         text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a {SIZE} tmpfs here (a container without CAP_SYS_ADMIN?): "
+                    f"{res.stderr.strip() or res.returncode}")
+    try:
+        yield mnt
+    finally:
+        if subprocess.run(["umount", str(mnt)], capture_output=True).returncode != 0:
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # a straggler still has a file open
+
+
+def _env(marker: str) -> dict[str, str]:
+    return {**os.environ, "HIL_TEST_MARKER": marker, "PYTHONPATH": str(ROOT)}
+
+
+def _whole_lines(path: Path) -> int:
+    """Lines in a log, asserting that every one is a whole candump -L line and the file ends with a newline."""
+    raw = path.read_bytes()
+    assert raw, f"{path} is empty"
+    assert raw.endswith(b"\n"), f"{path} ends in a cut line: {raw[-60:]!r}"
+    lines = raw.splitlines(keepends=True)
+    bad = [ln for ln in lines if not LINE.fullmatch(ln)]
+    assert not bad, bad[:3]
+    assert not load_log(path, strict=False).truncated
+    return len(lines)
+
+
+def _only_error(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in stderr, stderr[-3000:]
+    return lines[0]
+
+
+def _run_into(out: Path) -> subprocess.CompletedProcess[str]:
+    marker = uuid.uuid4().hex
+    try:
+        return subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", "3", "--out", str(out),
+                               "--no-progress"], cwd=ROOT, env=_env(marker), capture_output=True, text=True,
+                              timeout=150)
+    finally:
+        for pid in marked_pids(marker):
+            os.kill(pid, 9)
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_a_run_into_a_full_disk_is_one_error_line_exit_2_and_still_writes_its_summary(small_disk: Path) -> None:
+    import json
+
+    out = small_disk / "run"
+    res = _run_into(out)
+    assert res.returncode == 2, res.stderr[-3000:]
+    line = _only_error(res.stderr)
+    assert "No space left on device" in line and "summary" in line, line
+    assert (out / "candump.log").stat().st_size > 0
+    summary = json.loads((out / "summary.json").read_text())  # written, whole: from the space held back for it
+    assert summary["status"] == "failed", summary["status"]  # not the "running" of the run's start
+    assert any("No space left on device" in p for p in summary["problems"]), summary["problems"]
+    assert not (out / ".hil-summary-reserve").exists()
+
+
+@pytest.mark.realtime
+@pytest.mark.slow
+def test_a_run_into_a_full_disk_leaves_whole_lines(small_disk: Path) -> None:
+    out = small_disk / "run"
+    res = _run_into(out)
+    assert res.returncode == 2, res.stderr[-3000:]
+    _whole_lines(out / "candump.log")
+
+
+@pytest.mark.slow
+def test_record_on_a_full_disk_cuts_the_log_back_to_whole_lines(small_disk: Path) -> None:
+    log = small_disk / "rec.log"
+    with Broker().start() as broker, LocalBus(broker.channel) as feed:
+        rec = subprocess.Popen([sys.executable, "-m", "hil.cli", "record", "--bus", "local", "-c", broker.channel,
+                                "--out", str(log)], cwd=ROOT, env=_env(uuid.uuid4().hex),
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 30
+            while len(broker.stats["clients"]) < 2 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert len(broker.stats["clients"]) >= 2, "the recorder never joined the bus"
+            msg = can.Message(arbitration_id=0x100, data=bytes(range(8)), is_extended_id=False)
+            sent = 0
+            while rec.poll() is None and time.monotonic() < deadline:  # until the disk is full and it gives up
+                try:
+                    feed.send(msg, timeout=0.01)
+                    sent += 1
+                except can.CanError:
+                    time.sleep(0.001)
+            _, err = rec.communicate(timeout=30)
+        finally:
+            if rec.poll() is None:
+                rec.kill()
+                rec.wait()
+    assert rec.returncode == 2, err
+    line = _only_error(err)
+    kept = _whole_lines(log)
+    assert sent * 49 > 200 * 1024, sent  # the feed did fill the disk
+    assert "No space left on device" in line and f"keeps the first {kept} frames, whole lines" in line, line
