@@ -156,9 +156,9 @@ def lockstep_breakdown(table: Any, scenario_name: str = "tracking-1ch", duration
     Figures are inclusive microseconds per simulated millisecond (one plant tick), averaged over the run;
     the timers add about 0.3 us per wrapped call, which the instrumented wall time includes.
     """
-    import can
 
     from hil.nodes import EcuNode, PlantNode, RecorderNode
+    from hil.nodes.recorder import CandumpWriter
     from hil.run.lockstep import run_lockstep
     from hil.scenarios import scenario
     from hil.wire.codec import Codec, load_database
@@ -169,9 +169,9 @@ def lockstep_breakdown(table: Any, scenario_name: str = "tracking-1ch", duration
         "  plant physics (Plant.step)": (Plant, "step"),
         "ecu node step (all of it)": (EcuNode, "step"),
         "recorder drain (all of it)": (RecorderNode, "drain"),
-        "  log writing (CanutilsLogWriter)": (can.CanutilsLogWriter, "on_message_received"),
-        "codec encode (both nodes)": (Codec, "encode"),
-        "codec decode (both nodes)": (Codec, "decode"),
+        "  log writing (CandumpWriter)": (CandumpWriter, "on_message_received"),
+        "codec encode, SI (both nodes)": (Codec, "encode_si"),
+        "codec decode, SI (both nodes)": (Codec, "decode_si"),
         "E2E receive checks (both nodes)": (E2EReceiver, "check"),
     }
     spent = dict.fromkeys(targets, 0)
