@@ -33,7 +33,7 @@ from ecu.uds import (
     did_markdown,
     routine_markdown,
 )
-from hil.run.diaglink import client_config
+from hil.run.diaglink import client_config as diaglink_config
 
 IDENT = Identification("BH-4711-ECU", "SN-000123", "0.1.0")
 STUCK1 = 0x50112A
@@ -131,7 +131,7 @@ class DirectConnection(BaseConnection):
 def client_config() -> dict[str, Any]:
     """The project's tester configuration (hil.run.diaglink: one struct-built codec per DID of the table),
     plus a DID the client knows and the server does not."""
-    config = client_config(request_timeout=1.0)
+    config = diaglink_config(request_timeout=1.0)
     config["data_identifiers"][UNKNOWN_DID] = udsoncan.DidCodec(">B")
     return config
 
