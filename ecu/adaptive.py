@@ -106,7 +106,10 @@ class SmcLpdAdaptive(SmcLpd):
         currents = [c for _, _, c in h][1:]  # the currents held over the window's periods
         if min(currents) <= 0.0:
             return  # de-energised, or the first period: the valve was not modulating
-        i = sum(currents) / len(currents)
+        total = 0.0
+        for c in currents:  # left to right (sum() of floats rounds otherwise from Python 3.12 on)
+            total += c
+        i = total / len(currents)
         if (max(currents) - min(currents)) > p["id_di_mA"] * MA:
             return
         span = self.period * (len(h) - 1)

@@ -45,8 +45,18 @@ class VectorLaw:
         raise NotImplementedError
 
 
+def _pymin(a: Any, b: Any) -> Any:
+    """Python's ``min(a, b)`` element by element (b only where b < a: NaN handled as min() handles it)."""
+    return np.where(b < a, b, a)
+
+
+def _pymax(a: Any, b: Any) -> Any:
+    """Python's ``max(a, b)`` element by element (b only where b > a)."""
+    return np.where(b > a, b, a)
+
+
 def _clamp_current(i: np.ndarray) -> np.ndarray:
-    return np.minimum(np.maximum(i, 0.0), I_MAX)  # Controller.clamp_current
+    return _pymin(_pymax(i, 0.0), I_MAX)  # Controller.clamp_current: min(max(i, 0.0), I_MAX)
 
 
 class VectorPwm(VectorLaw):
@@ -70,13 +80,13 @@ class VectorPwm(VectorLaw):
             stuck = e < 0.0
         else:
             stuck = (e < 0.0) & ((h[-1] - h[0]) / MPA < p["rise_thr_MPa"])
-        self.integral = np.where(stuck, self.integral, np.maximum(-lim, np.minimum(lim, self.integral + e * T)))
+        self.integral = np.where(stuck, self.integral, _pymax(-lim, _pymin(lim, self.integral + e * T)))
         wanted = (p["kp"] * e + p["ki"] * self.integral) * MPA + dref * T
         dp = pm - pw
         pos = dp > 0.0
         rate = np.where(pos, p["g"] * np.sqrt(np.where(pos, dp, 0.0)), 0.0)
         ok = (wanted > 0.0) & (rate > 0.0)
-        open_frac = np.where(ok, np.minimum(1.0, wanted / np.where(ok, rate * T, 1.0)), 0.0)
+        open_frac = np.where(ok, _pymin(1.0, wanted / np.where(ok, rate * T, 1.0)), 0.0)
         open_frac = np.where(open_frac < p["min_open"], 0.0, open_frac)
         n = self.n
         return np.full(n, int(MODE_PWM)), np.full(n, p["i_on"]), 1.0 - open_frac
@@ -125,10 +135,11 @@ class _VectorSmcBase(VectorLaw):
         """The anti-windup freeze (saturation, pw standing still) and S = e + lambda integral(e), eq (24)."""
         h = self._pw_hist
         h.append(pw.copy())
+        pos = ~(e <= 0.0)  # _SmcBase._stuck returns False only where e <= 0 (a NaN error goes on)
         if len(h) < 2:
-            stuck = e > 0.0
+            stuck = pos
         else:
-            stuck = (e > 0.0) & ((h[-1] - h[0]) / MPA < self.p["rise_thr_MPa"])
+            stuck = pos & ((h[-1] - h[0]) / MPA < self.p["rise_thr_MPa"])
         freeze = ((self._sat > 0) & (e > 0.0)) | ((self._sat < 0) & (e < 0.0)) | stuck
         lim = self._lim
         nxt = self.integral + e * self.T
@@ -198,7 +209,7 @@ class VectorSmcLpdAdaptive(VectorSmcLpd):
         changed = (self._slope != before_s) | (self._offset != before_o)
         gain = self.p["k"] * self.p["lam"]
         if gain > 0.0 and changed.any():  # bumpless, as SmcLpdAdaptive.line
-            dp = np.maximum(pm - ref, 0.0)
+            dp = _pymax(pm - ref, 0.0)
             di = (self._offset - before_o) + (self._slope - before_s) * dp
             self.integral = np.where(changed, self.integral - di / gain, self.integral)
         return self._slope, self._offset
@@ -212,10 +223,10 @@ class VectorSmcLpdAdaptive(VectorSmcLpd):
         currents = [c for _, _, c in h][1:]
         lo = currents[0]
         hi = currents[0]
-        total = currents[0]  # summed left to right, as Python's sum() does
+        total = currents[0]  # summed left to right, as SmcLpdAdaptive._identify does
         for c in currents[1:]:
-            lo = np.minimum(lo, c)
-            hi = np.maximum(hi, c)
+            lo = _pymin(lo, c)
+            hi = _pymax(hi, c)
             total = total + c
         i = total / len(currents)
         span = self.T * (len(h) - 1)
@@ -254,9 +265,9 @@ class VectorSmcLpdAdaptive(VectorSmcLpd):
         table = self.proto.table  # type: ignore[attr-defined]
         t_slope, t_offset = table.slope, table.offset
         lo, hi = t_slope * (1.0 - p["bound_frac"]), t_slope * (1.0 + p["bound_frac"])
-        slope = np.minimum(np.maximum(slope, lo), hi)
+        slope = _pymin(_pymax(slope, lo), hi)
         bound = p["bound_mA"] * 1.0e-3
-        offset = np.minimum(np.maximum(offset, t_offset - bound), t_offset + bound)
+        offset = _pymin(_pymax(offset, t_offset - bound), t_offset + bound)
         self._slope = np.where(good, slope, self._slope)
         self._offset = np.where(good, offset, self._offset)
         bb = 1.0 / (self._slope * MPA)
@@ -284,7 +295,7 @@ class VectorSmc(_VectorSmcBase):
         e = (pw - ref) / MPA
         self._dpw(pw)
         S = self._surface(pw, e)
-        sat = np.maximum(-1.0, np.minimum(1.0, S / p["phi"]))
+        sat = _pymax(-1.0, _pymin(1.0, S / p["phi"]))
         return self._finish(p["i0"] + p["k"] * S + p["eta"] * sat)
 
 

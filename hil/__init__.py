@@ -2,25 +2,51 @@
 
 Start-up cost: python-can imports asammdf (and with it pandas) at ``import can`` for its own MF4 reader and
 writer, which this project does not use (``hil export`` and ``hil run --mf4`` use asammdf directly). That is 0.6 s
-to over a second per process here, and every ``hil`` command, node and test process pays it. So importing ``hil``
-before ``can`` hides asammdf from that import; :func:`restore_asammdf` (called by ``hil.analysis.export``) gives it
-back, python-can's MF4 support included. A program that imports ``can`` first keeps python-can as it is.
+to over a second per process here, and every ``hil`` command, node and test process pays it. So ``import hil``
+imports python-can with asammdf hidden from that one import, then unhides it: ``import asammdf`` works as usual
+afterwards, for this project and any other code in the process. python-can's MF4 reader and writer get it back
+on their first use (their ``__init__`` calls :func:`restore_asammdf`, which reloads ``can.io.mf4`` with asammdf).
+A program that imports ``can`` before ``hil`` keeps python-can as it is.
 """
 
 import sys as _sys
-
-if "can" not in _sys.modules and "asammdf" not in _sys.modules:
-    _sys.modules["asammdf"] = None  # type: ignore[assignment]  # `import asammdf` raises ImportError until restored
+from typing import Any as _Any
 
 
 def restore_asammdf() -> None:
-    """Make asammdf importable again and reload python-can's MF4 module so that its reader and writer work."""
-    if "asammdf" in _sys.modules and _sys.modules["asammdf"] is None:
-        del _sys.modules["asammdf"]
-        import asammdf  # noqa: F401
+    """Give python-can its MF4 support back: import asammdf and reload ``can.io.mf4`` if it was loaded without."""
+    mf4 = _sys.modules.get("can.io.mf4")
+    if mf4 is None or getattr(mf4, "asammdf", True) is not None:
+        return
+    import importlib
 
-        mf4 = _sys.modules.get("can.io.mf4")
-        if mf4 is not None:
-            import importlib
+    import asammdf  # noqa: F401
 
-            importlib.reload(mf4)
+    importlib.reload(mf4)  # the classes already handed out see the reloaded module's names: the same globals
+
+
+def _import_can_without_asammdf() -> None:
+    _sys.modules["asammdf"] = None  # type: ignore[assignment]  # `import asammdf` raises ImportError meanwhile
+    try:
+        import can  # noqa: F401
+    finally:
+        if _sys.modules.get("asammdf", 0) is None:
+            del _sys.modules["asammdf"]
+    mf4 = _sys.modules.get("can.io.mf4")
+    if mf4 is None or getattr(mf4, "asammdf", True) is not None:
+        return
+    for name in ("MF4Reader", "MF4Writer"):
+        cls = getattr(mf4, name, None)
+        if cls is None:
+            continue
+        original = cls.__init__
+
+        def __init__(self: _Any, *args: _Any, __original: _Any = original, **kwargs: _Any) -> None:
+            restore_asammdf()
+            __original(self, *args, **kwargs)
+
+        cls.__init__ = __init__
+
+
+if "can" not in _sys.modules and "asammdf" not in _sys.modules:
+    _import_can_without_asammdf()

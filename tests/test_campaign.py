@@ -41,7 +41,7 @@ def test_campaign_small(tmp_path: Path) -> None:
     assert (tmp_path / "campaign.png").stat().st_size > 10_000
     rmse = np.load(tmp_path / "rmse.npy")
     assert rmse.shape == (2, 6) and np.all(np.isfinite(rmse)) and data["per_valve"]["rows"] == ["pwm", "smc-lpd"]
-    assert np.array_equal(rmse[1], res["rmse_MPa"]["smc-lpd"])
+    assert "rmse_MPa" not in res  # with a folder the per-valve values are in rmse.npy only
     assert data["controllers"]["smc-lpd"]["rmse_MPa_max"] == pytest.approx(rmse[1].max())
     assert data["engine"] == "in-process" and data["workers"] == 1
     assert res["controllers"]["smc-lpd"]["rmse_MPa_median"] < res["controllers"]["pwm"]["rmse_MPa_median"]
@@ -83,8 +83,9 @@ def test_embedded_cluster_equals_in_process(tmp_path: Path) -> None:
     two = run_campaign(300, ["pwm", "smc"], seed=2, duration=0.5, progress=False, jobs=2, chunk=BLOCK,
                        out=tmp_path)
     assert two["engine"] == "dask" and two["workers"] == 2 and "127.0.0.1" in two["scheduler"]
-    for c in ("pwm", "smc"):
-        assert np.array_equal(one["rmse_MPa"][c], two["rmse_MPa"][c])
+    on_disk = np.load(tmp_path / "rmse.npy")
+    for j, c in enumerate(("pwm", "smc")):
+        assert np.array_equal(one["rmse_MPa"][c], on_disk[j])
     data = json.loads((tmp_path / "campaign.json").read_text())
     assert data["engine"] == "dask" and data["workers"] == 2 and data["chunk_valves"] == BLOCK
 
@@ -171,3 +172,52 @@ def test_embedded_cluster_listens_on_loopback_only() -> None:
     assert len(listening) >= 5, listening  # scheduler, HTTP server, two nannies, two workers
     for c in listening:
         assert ipaddress.ip_address(c.laddr.ip).is_loopback, f"{where}: listens on {c.laddr}"
+
+
+def test_a_bad_scheduler_leaves_the_previous_results(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["campaign", "--valves", "4", "--controllers", "pwm", "--duration", "0.2", "--no-progress", "--out",
+            str(tmp_path)]
+    assert main([*argv, "--jobs", "1"]) == 0
+    before = sorted(p.name for p in tmp_path.iterdir())
+    for bad in ("tcp://127.0.0.1", "tcp://127.0.0.1:notaport", "inproc://x", "tcp://[::1]", "tcp://127.0.0.1:9"):
+        assert main([*argv, "--scheduler", bad]) == 2, bad
+        err = capsys.readouterr().err
+        assert err.startswith("error: --scheduler") and "Traceback" not in err, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == before, bad  # nothing deleted
+
+
+def test_task_keys_are_unique_to_each_campaign() -> None:
+    """Two campaigns on one scheduler never share a result, whatever their pids and arguments."""
+    from hil.run import cluster
+
+    keys: list[str] = []
+
+    class _Future:
+        def __init__(self, key: str) -> None:
+            self.key = key
+
+        def result(self) -> np.ndarray:
+            return np.zeros(1)
+
+        def release(self) -> None:
+            pass
+
+    class _Client:
+        def submit(self, *a: Any, key: str, pure: bool) -> _Future:
+            keys.append(key)
+            return _Future(key)
+
+        def cancel(self, futures: Any) -> None:
+            pass
+
+    import dask.distributed
+
+    real = dask.distributed.as_completed
+    dask.distributed.as_completed = lambda fs: iter(fs)  # type: ignore[assignment]
+    try:
+        for duration in (6.0, 2.0):
+            cluster.run_tasks(run_chunk, (_Client(), {"engine": "dask", "workers": 1, "scheduler": "x"}), ["pwm"],
+                              [(0, 1)], 0, duration, lambda *a: None, lambda n: None, ticks_per_valve=1)
+    finally:
+        dask.distributed.as_completed = real
+    assert len(keys) == 2 and keys[0] != keys[1]

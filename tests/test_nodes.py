@@ -435,3 +435,25 @@ def test_demand_loss_is_a_safe_state_and_the_ecu_resumes() -> None:
         safe = [i for i, s in enumerate(states) if s == STATE_SAFE]
         assert all(currents[i] == 0.0 for i in safe)
         assert states[-1] == STATE_RUN and ecu.stats["resumptions"] == 1 and ecu.stats["demand_safe_entries"] == 1
+
+
+def test_a_plant_lagging_after_a_long_stall_ages_its_commands_once() -> None:
+    """After a stall longer than a catch-up call can integrate, the commands' age is shifted by the stall once,
+    not again on every tick while the plant catches up: a dead ECU still times out one limit after the stall."""
+    hub = SimHub()
+    with hub.bus() as pbus, hub.bus() as ebus:
+        plant = PlantNode(pbus, CODEC, _SC1)
+        ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
+        for k in range(200):
+            if k % 10 == 0 and k <= 190:  # the ECU dies after tick 190
+                ecu.step(k * 0.001)
+            plant.step(k * 0.001)
+        assert not any(plant.timed_out)
+        stall = 300  # six times what one catch-up call integrates (PlantNode.MAX_CATCH_UP)
+        k = 200 + stall
+        while not any(plant.timed_out) and k < 200 + stall + 200:
+            plant.step(k * 0.001)
+            k += 1
+        limit = plant.timeout_ticks
+        # the last command came at tick 190; not aged by the stall, it times out `limit` ticks after the stall
+        assert k - 1 <= 190 + stall + limit + 2, (k - 1, 190 + stall + limit)

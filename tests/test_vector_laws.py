@@ -69,3 +69,23 @@ def test_the_comparison_sees_a_difference() -> None:
         cmd = ref_law.step(Measurement(float(pm[0]), float(pw[0]), ref, 20.0, rate))
         differs |= float(cur[0]) != cmd.current
     assert differs
+
+
+@pytest.mark.parametrize("name", sorted(VECTOR_LAWS))
+def test_a_nan_reading_is_handled_as_the_scalar_law_handles_it(name: str) -> None:
+    """min()/max() of Python and numpy part ways on NaN; the vector laws follow Python's, so one NaN reading
+    leaves each element where the scalar law is (both recover or neither)."""
+    n = 3
+    vec = vector_law(name, n)
+    assert vec is not None
+    scalars = [make_controller(name) for _ in range(n)]
+    inputs = _inputs(7, n, 60)
+    pm, pw, ref, rate = inputs[20]
+    inputs[20] = (pm, np.array([np.nan, pw[1], pw[2]]), ref, rate)
+    for pm, pw, ref, rate in inputs:
+        mode, cur, duty = vec.step(pm, pw, ref, rate)
+        for j, c in enumerate(scalars):
+            cmd = c.step(Measurement(float(pm[j]), float(pw[j]), ref, 20.0, rate))
+            got = (int(mode[j]), float(cur[j]), float(duty[j]))
+            want = (int(cmd.mode), cmd.current, cmd.duty)
+            assert got == want or (np.isnan(got[1]) and np.isnan(want[1]) and got[0] == want[0]), (name, j, got, want)

@@ -270,21 +270,23 @@ def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float 
     results: dict[str, Any] = {"valves": n, "seed": seed, "duration_s": duration, "tolerances": {
         k: v for k, v in Tolerances().__dict__.items()}, "controllers": {}, "chunk_valves": chunk,
         "draw_block_valves": BLOCK}
-    with cluster.rmse_store(dest, len(controllers), n) as store:
+    with cluster.engine(scheduler, workers) as where, cluster.rmse_store(dest, len(controllers), n) as store:
         t0 = time.perf_counter()
         total = ticks_per_valve * n * len(controllers)
         with tqdm(total=total, desc=f"campaign {n} valves", unit="valve-tick", unit_scale=True,
                   disable=not progress) as bar:
-            engine = cluster.run_tasks(run_chunk, controllers, chunks(n, chunk), seed, duration,
+            engine = cluster.run_tasks(run_chunk, where, controllers, chunks(n, chunk), seed, duration,
                                        lambda row, first, pa: store.put(row, first, pa / MPA), bar.update,
-                                       jobs=workers, scheduler=scheduler, ticks_per_valve=ticks_per_valve)
+                                       ticks_per_valve=ticks_per_valve)
         results["elapsed_s"] = time.perf_counter() - t0
-        rmse = {c: np.asarray(store.rows[j]) for j, c in enumerate(controllers)}  # MPa
-        for c, r in rmse.items():
+        rows = store.rows  # MPa; one row at a time is read into memory for its statistics
+        for j, c in enumerate(controllers):
+            r = np.array(rows[j])
             results["controllers"][c] = {
                 "rmse_MPa_mean": float(r.mean()), "rmse_MPa_median": float(np.median(r)),
                 "rmse_MPa_p95": float(np.percentile(r, 95)), "rmse_MPa_max": float(r.max()),
             }
+            del r
         results.update(engine)
         results["jobs"] = engine["workers"]
         results["valve_steps_per_s"] = total / results["elapsed_s"] if results["elapsed_s"] > 0 else None
@@ -295,10 +297,11 @@ def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float 
                 tmp = dest / ".campaign.json.tmp"
                 tmp.write_text(json.dumps(results, indent=1) + "\n")
                 os.replace(tmp, dest / "campaign.json")
-                _plot(rmse, dest / "campaign.png", n)
+                _plot({c: rows[j] for j, c in enumerate(controllers)}, dest / "campaign.png", n)
             except OSError as err:
                 raise ConfigError(f"--out {dest}: cannot write the results ({err.strerror or err})") from err
-        results["rmse_MPa"] = {c: r.copy() for c, r in rmse.items()}  # for Python callers, not in the JSON
+        if dest is None:  # a Python caller without a folder gets the per-valve values (in memory anyway)
+            results["rmse_MPa"] = {c: np.asarray(rows[j]) for j, c in enumerate(controllers)}
     return results
 
 
@@ -309,8 +312,9 @@ def _plot(rmse: dict[str, np.ndarray], path: Path, n: int) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    allv = np.concatenate(list(rmse.values())) * 1e3
-    bins = np.logspace(np.log10(max(allv.min(), 1e-1)), np.log10(allv.max() * 1.05), 40)
+    lo = min(float(np.min(r)) for r in rmse.values()) * 1e3  # row by row: no copy of every row at once
+    hi = max(float(np.max(r)) for r in rmse.values()) * 1e3
+    bins = np.logspace(np.log10(max(lo, 1e-1)), np.log10(hi * 1.05), 40)
     for c, r in rmse.items():
         ax.hist(r * 1e3, bins=list(bins), histtype="step", lw=1.5, label=f"{c} (median {np.median(r) * 1e3:.1f} kPa)")
     ax.set_xscale("log")

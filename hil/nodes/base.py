@@ -133,7 +133,7 @@ class _Rx:
         self.grace = grace  #: how late a frame may be before its cycle counts as empty [s]
         self.next_due: float | None = None
         self.seen = False
-        self.last_stamp: float | None = None  #: timestamp of the newest frame used [s since the epoch]
+        self.last_stamp: float | None = None  #: timestamp of the newest frame taken [s since the epoch]
 
 
 STALL_SLACK_S = 0.004
@@ -338,6 +338,7 @@ class Node:
             return
         data = bytes(msg.data)
         rx.seen = True
+        rx.last_stamp = msg.timestamp  # it came (wait_for_frame waits for its arrival, used or not)
         receiver = rx.receiver
         before = receiver.state
         used = receiver.check(data)
@@ -362,7 +363,6 @@ class Node:
         self.rx_timestamp = msg.timestamp  # when the bus received it (sender's time in lockstep)
         if self._consume(rx.name, values, t_s):
             stats["rx_used"] += 1
-            rx.last_stamp = msg.timestamp
         else:
             stats["rx_invalid"] += 1
 

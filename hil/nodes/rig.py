@@ -124,6 +124,7 @@ class PlantNode(Node):
         self.commands: list[ValveCommand] = [ValveCommand() for _ in range(self.n)]
         self._received: list[ValveCommand] = list(self.commands)
         self._last_used_tick: list[int | None] = [None] * self.n
+        self._prev_target: int | None = None  # the tick of the previous step() call
         self._now_tick = self.plant.ticks
         self.timed_out = [True] * self.n
         self._had_timeout = [False] * self.n
@@ -199,13 +200,19 @@ class PlantNode(Node):
         # of this process must not look like the ECU's commands going missing.
         self._now_tick = max(self.plant.ticks, int(round(t_s / self.tick_s)))
         self.drain(t_s)
-        missed = int(round(t_s / self.tick_s)) - self.plant.ticks
-        if missed > 0:
-            # Nor may it age the commands: the ticks this process did not run are not counted against the
-            # newest command of each channel (its successors may still be queued, see Node._close_cycles).
+        target = int(round(t_s / self.tick_s))
+        missed = target - self.plant.ticks
+        # Nor may it age the commands: the ticks this process was not called for are not counted against the
+        # newest command of each channel (its successors may still be queued, see Node._close_cycles). Only
+        # the ticks skipped since the previous call: a plant that lags behind after a long stall is not aged
+        # again and again while it catches up.
+        skipped = target - self._prev_target - 1 if self._prev_target is not None else 0
+        self._prev_target = target
+        if skipped > 0:
             now = self._now_tick
-            self._last_used_tick = [None if last is None else min(now, last + missed)
+            self._last_used_tick = [None if last is None else min(now, last + skipped)
                                     for last in self._last_used_tick]
+        if missed > 0:
             catch_up = min(missed, self.MAX_CATCH_UP)
             for _ in range(catch_up):
                 self.plant.step()

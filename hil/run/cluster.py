@@ -13,6 +13,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
+import signal
+import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -21,7 +24,7 @@ import numpy as np
 
 from hil.errors import ConfigError, HilError
 
-__all__ = ["RmseStore", "client", "rmse_store", "run_tasks"]
+__all__ = ["RmseStore", "client", "engine", "rmse_store", "run_tasks"]
 
 OUTPUTS = ("campaign.json", "rmse.npy", "campaign.png")  #: what a campaign writes into its folder
 
@@ -76,52 +79,64 @@ def rmse_store(dest: Path | None, rows: int, n: int) -> Iterator[RmseStore]:
 Put = Callable[[int, int, np.ndarray], None]
 
 
-def run_tasks(task: Callable[..., np.ndarray], controllers: list[str], chunks: list[tuple[int, int]], seed: int,
-              duration: float, put: Put, progress: Callable[[int], Any], *, jobs: int, scheduler: str | None,
-              ticks_per_valve: int) -> dict[str, Any]:
-    """Run ``task(first, count, controller, seed, duration[, progress])`` (hil.analysis.campaign.run_chunk) for
-    every (controller, chunk), hand each result to ``put(row, first, rmse)`` as it arrives, and say where it
-    ran: {"engine": "dask" | "in-process", "workers": N, "scheduler": ...}."""
-    run_chunk = task
+@contextlib.contextmanager
+def engine(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, dict[str, Any]]]:
+    """Where the tasks will run, connected before anything is computed or any file is touched: (a Dask client or
+    None for this process, {"engine", "workers", "scheduler"}). A bad or unreachable ``--scheduler`` is a
+    ConfigError here, so a previous campaign's results in the output folder are left as they are."""
     if scheduler is None and jobs <= 1:
-        for row, c in enumerate(controllers):
-            for first, count in chunks:
-                put(row, first, run_chunk(first, count, c, seed, duration,
-                                          lambda ticks, k=count: progress(ticks * k)))
-        return {"engine": "in-process", "workers": 1, "scheduler": None}
+        yield None, {"engine": "in-process", "workers": 1, "scheduler": None}
+        return
     with client(scheduler, jobs) as (dask_client, where):
         workers = len(dask_client.scheduler_info().get("workers", {}))
         if workers < 1:
             raise ConfigError(f"the Dask cluster at {where} has no workers; start some with "
                               f"`dask worker {where}`")
-        from dask.distributed import as_completed
+        yield dask_client, {"engine": "dask", "workers": workers, "scheduler": where}
 
-        meta: dict[str, tuple[int, int, int]] = {}
-        futures = []
+
+def run_tasks(task: Callable[..., np.ndarray], where: tuple[Any, dict[str, Any]], controllers: list[str],
+              chunks: list[tuple[int, int]], seed: int, duration: float, put: Put, progress: Callable[[int], Any],
+              *, ticks_per_valve: int) -> dict[str, Any]:
+    """Run ``task(first, count, controller, seed, duration[, progress])`` (hil.analysis.campaign.run_chunk) for
+    every (controller, chunk) on ``where`` (from :func:`engine`), hand each result to ``put(row, first, rmse)`` as
+    it arrives; returns where it ran."""
+    dask_client, info = where
+    if dask_client is None:
         for row, c in enumerate(controllers):
             for first, count in chunks:
-                key = f"hil-campaign-{c}-{first}-{count}-{seed}-{os.getpid()}"
-                futures.append(dask_client.submit(run_chunk, first, count, c, seed, duration, key=key, pure=False))
-                meta[key] = (row, first, count)
-        try:
-            for fut in as_completed(futures):
-                row, first, count = meta[fut.key]
-                try:
-                    values = fut.result()
-                except HilError:
-                    raise
-                except ModuleNotFoundError as err:
-                    raise ConfigError(f"a worker of the Dask cluster at {where} cannot import this package "
-                                      f"({err}); install brake-hil in the workers' environment") from err
-                except Exception as err:  # noqa: BLE001 - a task's failure on the cluster, said in one line
-                    raise ConfigError(f"a campaign task failed on the Dask cluster at {where}: "
-                                      f"{type(err).__name__}: {err}") from err
-                put(row, first, np.asarray(values, dtype=np.float64))
-                progress(count * ticks_per_valve)
-                fut.release()
-        finally:
-            dask_client.cancel(futures)
-    return {"engine": "dask", "workers": workers, "scheduler": where}
+                put(row, first, task(first, count, c, seed, duration, lambda ticks, k=count: progress(ticks * k)))
+        return info
+    from dask.distributed import as_completed
+
+    run = uuid.uuid4().hex  # keys unique to this campaign: two on one scheduler never share a result
+    meta: dict[str, tuple[int, int, int]] = {}
+    futures = []
+    for row, c in enumerate(controllers):
+        for first, count in chunks:
+            key = f"hil-campaign-{run}-{c}-{first}-{count}"
+            futures.append(dask_client.submit(task, first, count, c, seed, duration, key=key, pure=False))
+            meta[key] = (row, first, count)
+    where_s = info["scheduler"]
+    try:
+        for fut in as_completed(futures):
+            row, first, count = meta[fut.key]
+            try:
+                values = fut.result()
+            except HilError:
+                raise
+            except ModuleNotFoundError as err:
+                raise ConfigError(f"a worker of the Dask cluster at {where_s} cannot import this package "
+                                  f"({err}); install brake-hil in the workers' environment") from err
+            except Exception as err:  # noqa: BLE001 - a task's failure on the cluster, said in one line
+                raise ConfigError(f"a campaign task failed on the Dask cluster at {where_s}: "
+                                  f"{type(err).__name__}: {err}") from err
+            put(row, first, np.asarray(values, dtype=np.float64))
+            progress(count * ticks_per_valve)
+            fut.release()
+    finally:
+        dask_client.cancel(futures)
+    return info
 
 
 @contextlib.contextmanager
@@ -133,12 +148,13 @@ def client(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, str]]:
     except ImportError as err:  # a dependency of the package; only a broken install lacks it
         raise ConfigError(f"dask[distributed] is not installed ({err}); pip install 'dask[distributed]'") from err
     if scheduler is not None:
-        if not scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")) or ":" not in scheduler[6:]:
+        m = re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):([0-9]{1,5})", scheduler)
+        if m is None or not 0 < int(m.group(3)) < 65536:
             raise ConfigError(f"--scheduler {scheduler!r}: give the scheduler's address, e.g. "
                               "--scheduler tcp://127.0.0.1:8786 (what `dask scheduler` prints)")
         try:
             c = Client(scheduler, timeout="5s")
-        except (OSError, TimeoutError) as err:
+        except (OSError, TimeoutError, ValueError) as err:
             raise ConfigError(f"--scheduler {scheduler}: cannot reach it ({err}); is `dask scheduler` running "
                               "there?") from err
         try:
@@ -146,8 +162,14 @@ def client(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, str]]:
         finally:
             c.close()
         return
-    cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address=None, silence_logs=logging.ERROR)
+    # Its processes start with SIGINT ignored (they keep that across exec): a Ctrl-C in the terminal reaches the
+    # whole process group, and the driver alone must take it, then close the cluster.
+    old_handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        cluster = LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=logging.ERROR)
+    finally:
+        signal.signal(signal.SIGINT, old_handler)
     try:
         c = Client(cluster)
         try:

@@ -114,6 +114,9 @@ def _compile_field(sig: cantools.database.can.Signal) -> _Field:
     )
 
 
+_MISSING = object()  #: a signal left out of an encode_si call (None is a value: the slow path refuses it)
+
+
 def _generate(msg: Message, fields: dict[str, _Field], payload: tuple[_Field, ...], has_e2e: bool) -> str:
     """Python source of one message's encoder and decoder, every constant of the DBC inlined.
 
@@ -169,8 +172,8 @@ def _generate(msg: Message, fields: dict[str, _Field], payload: tuple[_Field, ..
     for i, f in enumerate(payload):
         _, (mul, div) = CONVERSIONS.get(f.unit, ((1.0, 1.0), (1.0, 1.0)))
         enc_si += [
-            f"    v = get({f.name!r})",
-            "    if v is None:",
+            f"    v = get({f.name!r}, MISSING)",
+            "    if v is MISSING:",
             "        v = 0",
             "    else:",
             f"        v = v * {mul!r} / {div!r}",
@@ -206,6 +209,7 @@ def _compile(msg: Message) -> _Compiled:
         "PAYLOAD": payload,
         "REGISTER": e2e.data_id_register(msg.frame_id) if has_e2e else 0,
         "crc_continue": e2e.crc_continue,
+        "MISSING": _MISSING,
         "range_error": range_error,
         "counter_error": counter_error,
     }
@@ -355,8 +359,9 @@ class Codec:
     def encode_si(self, name: str, signals: Mapping[str, float | str], counter: int) -> bytes:
         """:meth:`encode` from SI values (Pa, A, m, fractions for ``%``), converted to the DBC's units and
         saturated to the DBC's ranges: what a sender puts on the bus when its value is beyond what the frame
-        can carry (a sensor's reading past the top of the signal, a current beyond CoilCurrentCmd). NaN or
-        infinity is not saturated: :class:`CodecError`, as in :meth:`encode`. Labels pass unchanged."""
+        can carry (a sensor's reading past the top of the signal, a current beyond CoilCurrentCmd; +-inf goes
+        to the range's ends). NaN is not saturated: :class:`CodecError`, as in :meth:`encode`. Labels pass
+        unchanged."""
         fast = self._by_name.get(name)
         if fast is not None and fast.payload_names.issuperset(signals):
             try:  # the generated SI encoder; a label or a counter that is no int takes the path below

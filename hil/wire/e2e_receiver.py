@@ -126,7 +126,7 @@ class E2EReceiver:
                 return False
             self.state = SmState.INIT
         window = self.window
-        if len(window) == window.maxlen:  # the oldest status leaves the window
+        if window.maxlen and len(window) == window.maxlen:  # the oldest status leaves the window
             old = window[0]
             if old in _GOOD:
                 self._good -= 1
