@@ -14,7 +14,7 @@ import pytest
 from hil.cli import main
 
 KEYS = (
-    "plant_tick_us", "ecu_step_us", "codec_encode_us", "codec_decode_us",
+    "plant_kernel_compiled", "plant_tick_us", "ecu_step_us", "codec_encode_us", "codec_decode_us",
     "lockstep_x_realtime_1ch", "lockstep_x_realtime_4ch",
     "rt_p99_lateness_us", "rt_max_lateness_us", "rt_miss_ratio", "rt_sched_fifo",
     "rt_nofifo_p99_lateness_us", "rt_nofifo_max_lateness_us", "rt_nofifo_miss_ratio", "rt_nofifo_sched_fifo",

@@ -327,6 +327,9 @@ def measure(mode: str = "full", progress: Callable[[str], None] | None = None,
     watch = MachineWatch()
 
     say("plant, ECU, codec")
+    import plant.kernel
+
+    res["plant_kernel_compiled"] = plant.kernel.COMPILED  # the figures below depend on it (setup.py)
     res["plant_tick_us"] = plant_tick_us(m.ticks)
     res["ecu_step_us"] = ecu_step_us(m.ticks)
     table = make_table()
