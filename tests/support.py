@@ -2,9 +2,33 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import can
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def marker_env(marker: str) -> dict[str, str]:
+    """The environment of a test's `hil` process: marked (see :func:`marked_pids`), the source tree importable."""
+    return {**os.environ, "HIL_TEST_MARKER": marker, "PYTHONPATH": str(ROOT)}
+
+
+def start_run(marker: str, out: Path, *options: str) -> subprocess.Popen[str]:
+    """`hil run --out OUT --no-progress OPTIONS...` as its own process, marked, stdout and stderr captured."""
+    cmd = [sys.executable, "-m", "hil.cli", "run", *options, "--out", str(out), "--no-progress"]
+    return subprocess.Popen(cmd, cwd=ROOT, env=marker_env(marker), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def reap(proc: subprocess.Popen[str]) -> None:
+    """Kill a process a test started if it still runs, and wait for it (in a ``finally``)."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
 
 
 def marked_pids(marker: str) -> list[int]:

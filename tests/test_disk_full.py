@@ -19,7 +19,7 @@ from pathlib import Path
 
 import can
 import pytest
-from support import marked_pids
+from support import marked_pids, marker_env, reap
 
 from hil.analysis.log import load_log
 from hil.bus.local import Broker, LocalBus
@@ -48,10 +48,6 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
             subprocess.run(["umount", "-l", str(mnt)], capture_output=True)  # a straggler still has a file open
 
 
-def _env(marker: str) -> dict[str, str]:
-    return {**os.environ, "HIL_TEST_MARKER": marker, "PYTHONPATH": str(ROOT)}
-
-
 def _whole_lines(path: Path) -> int:
     """Lines in a log, asserting that every one is a whole candump -L line and the file ends with a newline."""
     raw = path.read_bytes()
@@ -74,7 +70,7 @@ def _run_into(out: Path) -> subprocess.CompletedProcess[str]:
     marker = uuid.uuid4().hex
     try:
         return subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", "3", "--out", str(out),
-                               "--no-progress"], cwd=ROOT, env=_env(marker), capture_output=True, text=True,
+                               "--no-progress"], cwd=ROOT, env=marker_env(marker), capture_output=True, text=True,
                               timeout=150)
     finally:
         for pid in marked_pids(marker):
@@ -83,7 +79,9 @@ def _run_into(out: Path) -> subprocess.CompletedProcess[str]:
 
 @pytest.mark.realtime
 @pytest.mark.slow
-def test_a_run_into_a_full_disk_is_one_error_line_exit_2_and_still_writes_its_summary(small_disk: Path) -> None:
+def test_a_run_into_a_full_disk_is_one_error_line_exit_2_whole_lines_and_a_summary(small_disk: Path) -> None:
+    """One run into the full disk: one `error:` line, exit 2, the log cut back to whole lines by the run's
+    recorder, and summary.json written (status failed) into the space held back for it."""
     import json
 
     out = small_disk / "run"
@@ -91,20 +89,11 @@ def test_a_run_into_a_full_disk_is_one_error_line_exit_2_and_still_writes_its_su
     assert res.returncode == 2, res.stderr[-3000:]
     line = _only_error(res.stderr)
     assert "No space left on device" in line and "summary" in line, line
-    assert (out / "candump.log").stat().st_size > 0
-    summary = json.loads((out / "summary.json").read_text())  # written, whole: from the space held back for it
+    _whole_lines(out / "candump.log")
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed", summary["status"]  # not the "running" of the run's start
     assert any("No space left on device" in p for p in summary["problems"]), summary["problems"]
     assert not (out / ".hil-summary-reserve").exists()
-
-
-@pytest.mark.realtime
-@pytest.mark.slow
-def test_a_run_into_a_full_disk_leaves_whole_lines(small_disk: Path) -> None:
-    out = small_disk / "run"
-    res = _run_into(out)
-    assert res.returncode == 2, res.stderr[-3000:]
-    _whole_lines(out / "candump.log")
 
 
 @pytest.mark.slow
@@ -112,7 +101,7 @@ def test_record_on_a_full_disk_cuts_the_log_back_to_whole_lines(small_disk: Path
     log = small_disk / "rec.log"
     with Broker().start() as broker, LocalBus(broker.channel) as feed:
         rec = subprocess.Popen([sys.executable, "-m", "hil.cli", "record", "--bus", "local", "-c", broker.channel,
-                                "--out", str(log)], cwd=ROOT, env=_env(uuid.uuid4().hex),
+                                "--out", str(log)], cwd=ROOT, env=marker_env(uuid.uuid4().hex),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             deadline = time.monotonic() + 30
@@ -129,9 +118,7 @@ def test_record_on_a_full_disk_cuts_the_log_back_to_whole_lines(small_disk: Path
                     time.sleep(0.001)
             _, err = rec.communicate(timeout=30)
         finally:
-            if rec.poll() is None:
-                rec.kill()
-                rec.wait()
+            reap(rec)
     assert rec.returncode == 2, err
     line = _only_error(err)
     kept = _whole_lines(log)

@@ -10,8 +10,6 @@ outside the run"). Marked realtime and slow (a 4 s run).
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -19,7 +17,8 @@ from pathlib import Path
 
 import can
 import pytest
-from test_kills import find_parts, kill_marked, listening_port, run_env
+from support import reap, start_run
+from test_kills import find_parts, kill_marked, listening_port
 
 import hil.bus.local  # noqa: F401  (registers the hil-local interface with python-can)
 from hil.bus.broker import MAX_RATE_FPS
@@ -48,10 +47,7 @@ def _flood(channel: str, sent: list[int], stop: threading.Event) -> None:
 def test_a_foreign_client_flooding_the_local_bus_degrades_the_run(tmp_path: Path) -> None:
     marker = uuid.uuid4().hex
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "hil.cli", "run", "--bus", "local", "--duration", "4", "--out", str(out),
-           "--no-progress"]
-    p = subprocess.Popen(cmd, cwd=ROOT, env=run_env(marker), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+    p = start_run(marker, out, "--bus", "local", "--duration", "4")
     sent = [0]
     stop = threading.Event()
     flooder = None
@@ -70,8 +66,7 @@ def test_a_foreign_client_flooding_the_local_bus_degrades_the_run(tmp_path: Path
         stop.set()
         if flooder is not None:
             flooder.join(5)
-        if p.poll() is None:
-            p.kill()
+        reap(p)
         kill_marked(marker)
     summary = json.loads((out / "summary.json").read_text())
     assert sent[0] > MAX_RATE_FPS * took, f"the test's client sent only {sent[0]} frames in {took:.1f} s"

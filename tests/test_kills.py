@@ -13,14 +13,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
-import sys
 import time
 import uuid
 from pathlib import Path
 
 import pytest
-from support import marked_pids
+from support import marked_pids, marker_env, reap, start_run
 
 from hil.run.verdict import EXIT_CODES
 
@@ -28,8 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LISTEN = "0A"  # TCP state of a listening socket in /proc/net/tcp*
 
 
-def run_env(marker: str) -> dict[str, str]:
-    return {**os.environ, "HIL_TEST_MARKER": marker, "PYTHONPATH": str(ROOT)}
+run_env = marker_env  # the name tests/test_flood.py imports
 
 
 def _socket_inodes(pid: int) -> set[str]:
@@ -118,10 +115,7 @@ def kill_marked(marker: str) -> None:
 def test_a_part_killed_mid_run_fails_the_run_and_is_named(tmp_path: Path, part: str) -> None:
     marker = uuid.uuid4().hex
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "hil.cli", "run", "--bus", "auto", "--duration", "4", "--out", str(out),
-           "--no-progress"]
-    p = subprocess.Popen(cmd, cwd=ROOT, env=run_env(marker), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+    p = start_run(marker, out, "--bus", "auto", "--duration", "4")
     try:
         pids = find_parts(marker, p.pid, out / "candump.log")
         time.sleep(2.0)  # well into the run (0.3 s standstill, then the scenario)
@@ -130,8 +124,7 @@ def test_a_part_killed_mid_run_fails_the_run_and_is_named(tmp_path: Path, part: 
         # the runner's bounds: the nodes' deadline, 10 s for the recorder, 5 s for the broker, the reaping
         _, err = p.communicate(timeout=150)
     finally:
-        if p.poll() is None:
-            p.kill()
+        reap(p)
         kill_marked(marker)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pids"][part] == pids[part], (summary["pids"], pids)  # the test killed the part it meant to

@@ -346,16 +346,21 @@ def test_codec_decode_of_any_frame_is_values_or_a_codec_error(fid: int, data: by
         assert all(v == v for v in values.values())  # never NaN: integers times a scale
 
 
+def _step_both(plant: PlantNode, ecu: EcuNode, ticks: range, ecu_until: int | None = None) -> None:
+    """Plant ticks of 1 ms, the ECU every 10th of them (up to tick ``ecu_until``), in lockstep order."""
+    for k in ticks:
+        if k % 10 == 0 and (ecu_until is None or k <= ecu_until):
+            ecu.step(k * 0.001)
+        plant.step(k * 0.001)
+
+
 def test_a_stall_of_the_plant_itself_is_not_a_command_timeout() -> None:
     """Commands that queued up while the plant process was stalled count from when they are read."""
     hub = SimHub()
     with hub.bus() as pbus, hub.bus() as ebus:
         plant = PlantNode(pbus, CODEC, _SC1)
         ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
-        for k in range(100):
-            if k % 10 == 0:
-                ecu.step(k * 0.001)
-            plant.step(k * 0.001)
+        _step_both(plant, ecu, range(100))
         assert not any(plant.timed_out)
         for k in range(100, 140, 10):  # the plant misses 40 ms; the ECU keeps sending
             ecu.step(k * 0.001)
@@ -392,20 +397,14 @@ def test_a_stall_of_the_plant_is_not_taken_for_lost_commands_when_they_come_late
         pbus = _Late(inner)
         plant = PlantNode(pbus, CODEC, _SC1)
         ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
-        for k in range(200):
-            if k % 10 == 0:
-                ecu.step(k * 0.001)
-            plant.step(k * 0.001)
+        _step_both(plant, ecu, range(200))
         assert not any(plant.timed_out)
         for k in range(200, 200 + stall_ms, 10):  # the plant misses stall_ms; the ECU keeps sending
             ecu.step(k * 0.001)
         pbus.hold = True
         plant.step((200 + stall_ms) * 0.001)  # runs again before its bus shows the queued frames
         pbus.hold = False
-        for k in range(201 + stall_ms, 260 + stall_ms):
-            if k % 10 == 0:
-                ecu.step(k * 0.001)
-            plant.step(k * 0.001)
+        _step_both(plant, ecu, range(201 + stall_ms, 260 + stall_ms))
         transitions = plant.receiver("ValveCommandA").transitions
         assert plant.stats["timeouts"] == 0 and not any(plant.timed_out), plant.events
         assert "VALID->INVALID" not in transitions, transitions
@@ -444,10 +443,7 @@ def test_a_plant_lagging_after_a_long_stall_ages_its_commands_once() -> None:
     with hub.bus() as pbus, hub.bus() as ebus:
         plant = PlantNode(pbus, CODEC, _SC1)
         ecu = EcuNode(ebus, CODEC, _SC1.channels, "smc")
-        for k in range(200):
-            if k % 10 == 0 and k <= 190:  # the ECU dies after tick 190
-                ecu.step(k * 0.001)
-            plant.step(k * 0.001)
+        _step_both(plant, ecu, range(200), ecu_until=190)  # the ECU dies after tick 190
         assert not any(plant.timed_out)
         stall = 300  # six times what one catch-up call integrates (PlantNode.MAX_CATCH_UP)
         k = 200 + stall

@@ -16,7 +16,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from support import marked_pids
+from support import marked_pids, reap
 
 from hil.bus.local import RECORD, Broker, LocalBus
 
@@ -118,9 +118,7 @@ def test_a_run_listens_on_loopback_only(tmp_path: Path) -> None:
             time.sleep(0.1)
         out, err = proc.communicate(timeout=60)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        reap(proc)
     # the run completed (ok, or degraded by the shared machine's scheduling: the verdict is not this test's
     # subject, the sockets are)
     assert proc.returncode in (0, 1), err
