@@ -82,7 +82,11 @@ def test_a_restart_on_schedule_leaves_the_run_ok(tmp_path: Path, kind: str) -> N
         r, summary, _ = _run(tmp_path, f'[[fault]]\nkind = "{kind}"\nat = 0.8\ndown = 0.2\n', 2.0)
         problems = summary["problems"]
         assert not any("someone else" in p for p in problems), problems  # its own replacement is no stranger
-        assert not any("PlantPressures frames" in p for p in problems), problems  # nor the frames it removes
+        # nor are the frames a plant restart removes counted as lost; frames a stall of the VM cost (the verdict
+        # then names the plant's missed deadlines too) are real losses, and such an attempt is tried again
+        stalled = any("missed" in p and "deadlines" in p for p in problems)
+        if not stalled:
+            assert not any("PlantPressures frames" in p for p in problems), problems
         if r.returncode == 0:
             break
     assert r.returncode == 0 and summary["status"] == "ok", (r.stderr, problems)
