@@ -34,6 +34,9 @@ class Measurement:
     #: rate of the reference [Pa/s] when the reference generator provides it; laws that need it fall
     #: back to a backward difference of pw_ref otherwise
     pw_ref_rate: float | None = None
+    #: mean of the wheel readings the ECU received this period [Pa], where the node gives it: on readings
+    #: coarser than the sensor noise it moves by less than one step (ecu.smc._SmcBase._stuck)
+    pw_mean: float | None = None
 
 
 #: a law's output: the valve command of :mod:`core.command`, the same type the plant's driver takes

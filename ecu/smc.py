@@ -17,7 +17,9 @@ laws below evaluate S in MPa and convert at the edge.
   moves (``lead_s = 0.015``);
 * lambda = 200 1/s and k = 0.02 A/MPa instead of the paper's 3 and 0.1;
 * no integration while pw cannot rise (``rise_thr_MPa``, ``rise_window``): an inlet valve cannot lower pw,
-  so overshoot is not wound into the surface.
+  so overshoot is not wound into the surface; on readings coarser than the threshold (``reading_lsb_MPa``,
+  which the ECU node sets from the DBC) the rise is judged on the period's mean reading over
+  ``rise_window_coarse`` periods, so that a one-step flicker does not count as one.
 """
 
 from __future__ import annotations
@@ -59,7 +61,11 @@ class _SmcBase(Controller):
         self._pw_prev: float | None = None
         self._ref_prev: float | None = None
         self._dpw_f = 0.0
-        self._pw_hist: deque[float] = deque(maxlen=int(self.params.get("rise_window", 1.0)) + 1)
+        lsb, thr = self.params.get("reading_lsb_MPa", 0.0), self.params["rise_thr_MPa"]
+        self._coarse = lsb > thr  # readings in steps coarser than the rise threshold (_stuck)
+        self._rise_thr = max(thr, 0.5 * lsb) if self._coarse else thr
+        window = self.params.get("rise_window_coarse", 1.0) if self._coarse else self.params.get("rise_window", 1.0)
+        self._pw_hist: deque[float] = deque(maxlen=int(window) + 1)
         self._pm_hist: deque[float] = deque(maxlen=int(self.params.get("rate_window", 1.0)) + 1)
         self._sat = 0  # -1 / +1 when the previous command was clamped at 0 / I_MAX
         self._S = 0.0
@@ -85,12 +91,18 @@ class _SmcBase(Controller):
         """An inlet valve cannot lower pw: a positive error while pw stands still is overshoot that no
         current can remove, and integrating it only winds the surface up. pw counts as standing still when
         it rose less than rise_thr_MPa over the last rise_window periods (a window, so that a slow leak
-        stands out of the sensor noise)."""
+        stands out of the sensor noise).
+
+        Readings coarser than that threshold (``reading_lsb_MPa``, the sensor signal's resolution: 10 kPa
+        on the classic CAN frame) flicker by a whole step while the pressure sits near a step's edge, and
+        every upward flick passed for a rise. There the rise is taken from the mean of the period's readings
+        (``meas.pw_mean``, which moves by a fraction of a step as the noise dithers the edge) over
+        ``rise_window_coarse`` periods, and must reach half a step."""
         h = self._pw_hist
-        h.append(meas.pw)
+        h.append(meas.pw_mean if self._coarse and meas.pw_mean is not None else meas.pw)
         if e <= 0.0:
             return False
-        return len(h) < 2 or (h[-1] - h[0]) / MPA < self.params["rise_thr_MPa"]
+        return len(h) < 2 or (h[-1] - h[0]) / MPA < self._rise_thr
 
     def _finish(self, i_raw: float, **terms: float) -> Command:
         i = self.clamp_current(i_raw)
@@ -103,7 +115,8 @@ class _SmcLpdBase(_SmcBase):
     derivative_sign = 1.0  # +1: as printed; -1: corrected
 
     defaults = {"lam": 3.0, "k": 0.1, "int_limit_MPa_s": math.inf, "dpw_filter_s": 0.0, "d_gain": 1.0,
-                "rise_thr_MPa": math.inf, "rise_window": 1.0, "ff_ref": 0.0, "lead_s": 0.0, "rate_window": 5.0}
+                "rise_thr_MPa": math.inf, "rise_window": 1.0, "reading_lsb_MPa": 0.0, "rise_window_coarse": 15.0,
+                "ff_ref": 0.0, "lead_s": 0.0, "rate_window": 5.0}
 
     def __init__(self, table: CalibrationTable | None = None, **kw: Any) -> None:
         self.table = table or default_table()

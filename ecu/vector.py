@@ -116,7 +116,12 @@ class _VectorSmcBase(VectorLaw):
         self._lim = self.p.get("int_limit_MPa_s", np.inf)
         self._pw_prev: np.ndarray | None = None
         self._dpw_f = np.zeros(n)
-        self._pw_hist: deque[np.ndarray] = deque(maxlen=int(self.p.get("rise_window", 1.0)) + 1)
+        # as _SmcBase.reset; these arrays carry no period mean, so coarse readings only change the window
+        lsb, thr = self.p.get("reading_lsb_MPa", 0.0), self.p["rise_thr_MPa"]
+        self._coarse = lsb > thr
+        self._rise_thr = max(thr, 0.5 * lsb) if self._coarse else thr
+        window = self.p.get("rise_window_coarse", 1.0) if self._coarse else self.p.get("rise_window", 1.0)
+        self._pw_hist: deque[np.ndarray] = deque(maxlen=int(window) + 1)
         self._pm_hist: deque[np.ndarray] = deque(maxlen=int(self.p.get("rate_window", 1.0)) + 1)
         self._sat = np.zeros(n, dtype=int)
 
@@ -139,7 +144,7 @@ class _VectorSmcBase(VectorLaw):
         if len(h) < 2:
             stuck = pos
         else:
-            stuck = pos & ((h[-1] - h[0]) / MPA < self.p["rise_thr_MPa"])
+            stuck = pos & ((h[-1] - h[0]) / MPA < self._rise_thr)
         freeze = ((self._sat > 0) & (e > 0.0)) | ((self._sat < 0) & (e < 0.0)) | stuck
         lim = self._lim
         nxt = self.integral + e * self.T

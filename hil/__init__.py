@@ -48,5 +48,39 @@ def _import_can_without_asammdf() -> None:
         cls.__init__ = __init__
 
 
+def _is_cli() -> bool:
+    """This process runs the `hil` command: the console script, or ``python -m hil.cli``."""
+    import os
+
+    argv = list(getattr(_sys, "orig_argv", None) or [])
+    if "-m" in argv[:-1] and argv[argv.index("-m") + 1] == "hil.cli":
+        return True
+    return bool(_sys.argv) and os.path.basename(_sys.argv[0]) == "hil"
+
+
+def _interrupted_at_start_up(signum: int, frame: object) -> None:
+    """SIGINT/SIGTERM before the command's own handlers are in place (``hil.cli.main`` installs them): the
+    command has started nothing yet, so it ends at once, as an interrupt (status 130), not with a traceback
+    out of whatever module was being imported."""
+    import os
+
+    _sys.stderr.write("interrupted\n")
+    _sys.stderr.flush()
+    os._exit(130)
+
+
+def _guard_start_up() -> None:
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(sig) in (signal.default_int_handler, signal.SIG_DFL):
+            signal.signal(sig, _interrupted_at_start_up)
+
+
+if _is_cli():
+    _guard_start_up()
 if "can" not in _sys.modules and "asammdf" not in _sys.modules:
     _import_can_without_asammdf()

@@ -103,6 +103,45 @@ def test_smc_lpd_does_not_wind_up_on_a_shut_valve() -> None:
     assert c.components["integral"] < 0.0
 
 
+
+def _integral_after(name: str, readings: list[tuple[float, float]], **params: float) -> float:
+    """The integral after steps at (newest reading, the period's mean reading) [MPa], 10 kPa above a
+    1.80 MPa reference."""
+    c = make_controller(name, **params)
+    for pw, mean in readings:
+        c.step(Measurement(4.0 * MPA, pw * MPA, 1.80 * MPA, pw_mean=mean * MPA))
+    return float(c.components["integral"])
+
+
+def _periods(true_MPa: list[float], seed: int) -> list[tuple[float, float]]:
+    """(newest reading, mean reading) per 10 ms period: ten 1 kHz readings of the true pressure with the
+    sensor noise (sigma 1.67 kPa) on the classic frame's 10 kPa steps (edges at x.xx5 MPa)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in true_MPa:
+        r = np.round((p + 0.00167 * rng.standard_normal(10) + 0.1) / 0.01) * 0.01 - 0.1
+        out.append((float(r[-1]), float(np.mean(r))))
+    return out
+
+
+def test_smc_lpd_takes_a_flickering_reading_for_standing_still_and_a_creep_for_a_leak() -> None:
+    # A wheel held at 1.815 MPa, on the edge of a 10 kPa step, 15 kPa above the reference: the newest
+    # reading flickers between 1.81 and 1.82. That is overshoot, and integrating it winds the current up
+    # (seen through CAN: +25 mA over a 1 s hold, then a 115 kPa lag when the demand rose again).
+    coarse = {"reading_lsb_MPa": 0.01}
+    flicker = _periods([1.815] * 300, seed=3)
+    on_newest = _integral_after("smc-lpd", flicker)  # the rule for fine readings: every upward flick counts
+    on_mean = _integral_after("smc-lpd", flicker, **coarse)
+    assert on_newest > 0.0
+    assert on_mean <= 0.25 * on_newest, (on_mean, on_newest)
+    # a leak: the wheel creeps up at 70 kPa/s; that is integrated on coarse readings as on fine ones
+    creep = _periods([1.815 + 0.0007 * k for k in range(60)], seed=4)
+    assert _integral_after("smc-lpd", creep, **coarse) >= 0.5 * _integral_after("smc-lpd", creep) > 0.0
+    # the CAN FD frame's 0.25 kPa is finer than the 3 kPa threshold: the rule for fine readings applies
+    assert not make_controller("smc-lpd", reading_lsb_MPa=0.00025)._coarse
+    assert make_controller("smc-lpd", **coarse)._coarse
+
+
 def test_current_is_clamped() -> None:
     c = make_controller("smc-lpd")
     cmd = c.step(Measurement(9.9 * MPA, 0.0, 0.0))

@@ -10,7 +10,7 @@ from typing import Any
 import can
 
 from core.units import MPA
-from ecu import ECU_PERIOD, SAFE_COMMAND, Command, controller_input_window, make_controller
+from ecu import ECU_PERIOD, SAFE_COMMAND, Command, controller_defaults, controller_input_window, make_controller
 from ecu.calibration import CalibrationTable, nominal
 from ecu.monitor import MonitorParams, SensorMonitor, coil_current
 from ecu.zero import LEARNT, ZeroLearner
@@ -33,6 +33,7 @@ from hil.nodes.base import (
     ecu_side_reception,
     frame_channels,
 )
+from hil.nodes.fit import line_at_newest
 from hil.wire import plausibility
 from hil.wire.codec import Codec
 from hil.wire.e2e_receiver import E2EConfig, SmState
@@ -111,6 +112,9 @@ class EcuNode(Node):
         self.n = n
         self.limits = dbc_limits(codec, limits)
         kw: dict[str, Any] = dict(params or {})
+        if "reading_lsb_MPa" in controller_defaults(controller) and "reading_lsb_MPa" not in kw:
+            # the law's anti-windup must know how coarse its wheel readings are (ecu.smc._SmcBase._stuck)
+            kw["reading_lsb_MPa"] = codec.signal_resolution_si("PlantPressures", "WheelPressure1") / MPA
         if controller in TABLE_FREE_CONTROLLERS:
             tables: list[CalibrationTable | None] = [None] * n
             self.table_source = "none (the law takes no table)"
@@ -135,6 +139,10 @@ class EcuNode(Node):
             make_controller(controller, period=self.period, **kw, **({} if t is None else {"table": t}))
             for t in tables
         ]
+        # per-period sums of each wheel's readings, kept only for a law whose readings are coarse
+        coarse = any(getattr(c, "_coarse", False) for c in self.ctrls)
+        self._mean_sums: list[float] | None = [0.0] * n if coarse else None
+        self._mean_counts = [0] * n
         choices = (
             codec.database.get_message_by_name("EcuStatusA").get_signal_by_name("ActiveController").choices
         )
@@ -231,6 +239,9 @@ class EcuNode(Node):
                     self.pw[ch] = pw
                     self.pw_frame[ch] = raw
                     any_ok = True
+                    if self._mean_sums is not None:
+                        self._mean_sums[ch] += pw
+                        self._mean_counts[ch] += 1
                 else:
                     if not self._ch_bad_now[ch]:
                         self.event(t_s, "IMPLAUSIBLE", f"channel {ch + 1}", problem)
@@ -315,6 +326,8 @@ class EcuNode(Node):
         self._demand_fresh = False
         self._next_fresh = False
         self._ch_bad_now = [False] * self.n
+        if self._mean_sums is not None:  # this period's sums of each wheel's readings
+            self._mean_sums, self._mean_counts = [0.0] * self.n, [0] * self.n
         self.drain(t_s)
         if self.fresh_wait_s > 0.0:  # real time: this tick's PlantPressures may still be on its way (Node)
             self.wait_for_frame(t_s, self._pp.frame_id, self.epoch + t_s - 0.5 * self._pp_period, self.fresh_wait_s)
@@ -383,7 +396,7 @@ class EcuNode(Node):
                     and not self._diag_bad[ch]:
                 try:
                     meas = plausibility.measurement(pm_law, pw_law[ch], self.refs[ch], self.temperature,
-                                                    self.limits, pw_ref_rate=rates[ch])
+                                                    self.limits, pw_ref_rate=rates[ch], pw_mean=self._pw_mean(ch))
                 except plausibility.PlausibilityError as err:
                     self.event(t_s, "IMPLAUSIBLE", f"channel {ch + 1}", str(err))
                     self.stats["implausible_values"] += 1
@@ -485,7 +498,7 @@ class EcuNode(Node):
         """The law's input window in frames, when the frames carry the sensors' resolution; else 1.
 
         Measured (tracking, lockstep, smc-lpd, seed 0, true pressure): CAN FD (0.25 kPa) 5.77e-3 newest
-        reading, 4.90e-3 fitted; classic (10 kPa wheel step) 7.06e-3 newest, 7.73e-3 fitted: a line through
+        reading, 4.90e-3 fitted; classic (10 kPa wheel step) 7.49e-3 newest, 8.20e-3 fitted: a line through
         a staircase of 10-kPa steps only spreads the rounding.
         """
         window = controller_input_window(controller)
@@ -494,33 +507,21 @@ class EcuNode(Node):
             return 1
         return max(1, int(round(window / pp_period)))
 
+    def _pw_mean(self, ch: int) -> float | None:
+        """The mean of channel ``ch``'s wheel readings this period, for a law that asks (None otherwise)."""
+        if self._mean_sums is None or not self._mean_counts[ch]:
+            return None
+        return self._mean_sums[ch] / self._mean_counts[ch]
+
     def _law_pressures(self) -> tuple[float, list[float]]:
         """The pressures the laws get [Pa]: the newest readings, or with ``fit_frames`` > 1 a straight line
-        fitted to the newest ``fit_frames`` readings, evaluated at the newest one's time (the sensor noise
-        averaged down, no lag on a ramp)."""
-        r = self._recent
-        if self.fit_frames <= 1 or len(r) < 3:
+        through the newest ``fit_frames`` readings at the newest one's time (:func:`hil.nodes.fit.line_at_newest`)."""
+        fitted = None
+        if self.fit_frames > 1:
+            fitted = line_at_newest(self._recent, (self.fit_frames + 1) * self._pp_period)
+        if fitted is None:
             return self.pm, list(self.pw[: self.n])
-        t0 = r[-1][0]
-        # only readings of the window itself: frames that stopped and came back leave older ones behind
-        horizon = (self.fit_frames + 1) * self._pp_period
-        while r and not -horizon <= r[0][0] - t0 <= 0.0:
-            r.popleft()
-        if len(r) < 3:
-            return self.pm, list(self.pw[: self.n])
-        ts = [t - t0 for t, _ in r]
-        m = len(ts)
-        tm = sum(ts) / m
-        sxx = sum((t - tm) ** 2 for t in ts)
-        if not sxx > 0.0:
-            return self.pm, list(self.pw[: self.n])
-        out = []
-        for j in range(1 + self.n):
-            ys = [v[j] for _, v in r]
-            ym = sum(ys) / m
-            b = sum((t - tm) * (y - ym) for t, y in zip(ts, ys)) / sxx
-            out.append(ym + b * (0.0 - tm))
-        return out[0], out[1:]
+        return fitted[0], fitted[1:]
 
     def _look_ahead_fraction(self, t_s: float) -> float:
         """How far from PressureDemand towards PressureDemandNext this period's reference lies (0..1).

@@ -336,6 +336,13 @@ class Codec:
         (mul, div), _ = CONVERSIONS.get(unit, ((1.0, 1.0), (1.0, 1.0)))
         return lo * mul / div, hi * mul / div
 
+    def signal_resolution_si(self, name: str, signal: str) -> float:
+        """One step of ``signal`` (its DBC scale) in SI: the finest change a receiver can see."""
+        self.signal_range(name, signal)  # the same error for an unknown signal
+        f = self._compiled(name).fields[signal]
+        (mul, div), _ = CONVERSIONS.get(f.unit, ((1.0, 1.0), (1.0, 1.0)))
+        return abs(f.scale) * mul / div
+
     def encode(self, name: str, signals: Mapping[str, float | str], counter: int) -> bytes:
         """Encode physical ``signals`` of message ``name``, E2E trailer filled with ``counter``.
 

@@ -91,7 +91,8 @@ def command_problem(mode: float, current: float, duty: float, limits: Limits = D
 
 
 def measurement(pm: float, pw: float, pw_ref: float, temperature_C: float = 20.0,
-                limits: Limits = DEFAULT_LIMITS, pw_ref_rate: float | None = None) -> Measurement:
+                limits: Limits = DEFAULT_LIMITS, pw_ref_rate: float | None = None,
+                pw_mean: float | None = None) -> Measurement:
     """A :class:`ecu.Measurement`, or :class:`PlausibilityError` if any value is NaN, inf or out of range.
 
     The one way the ECU node makes a measurement, so a control law never sees an implausible input.
@@ -103,9 +104,11 @@ def measurement(pm: float, pw: float, pw_ref: float, temperature_C: float = 20.0
         problem = f"temperature {temperature_C!r} degC outside {limits.t_min_C}..{limits.t_max_C} degC"
     if problem is None and pw_ref_rate is not None and not math.isfinite(pw_ref_rate):
         problem = f"pressure reference rate {pw_ref_rate!r} Pa/s is not finite"
+    if problem is None and pw_mean is not None and not math.isfinite(pw_mean):
+        problem = f"mean wheel pressure {pw_mean!r} Pa is not finite"
     if problem is not None:
         raise PlausibilityError(problem)
-    return Measurement(pm, pw, pw_ref, temperature_C, pw_ref_rate)
+    return Measurement(pm, pw, pw_ref, temperature_C, pw_ref_rate, pw_mean)
 
 
 def finite(*values: float) -> bool:
