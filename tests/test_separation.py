@@ -21,7 +21,8 @@ import pytest
 from support import marked_pids
 
 from hil.analysis.candump import load_log
-from hil.analysis.report import demand_tracking
+from hil.analysis.report import demand_tracking, scenario_window
+from hil.run.verdict import MAX_OVERRUN_FRACTION
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.realtime, pytest.mark.slow]
@@ -128,6 +129,42 @@ def _separated(tmp: Path, first: str, ecu_cmd: list[str] | None = None) -> tuple
         assert marked_pids(parts.marker) == []
 
 
+def _stalled(log_path: Path, plant: dict) -> str | None:
+    """Why the machine spoilt this attempt, by the run verdict's own limits, or None.
+
+    A real-time run on a shared VM: a stall of a process longer than one ECU period (a gap in PlantPressures,
+    or the plant missing more than 0.5 % of its deadlines) is a degraded run, which `hil run` would report as
+    such, not a measurement of the rig; the ECU then goes safe after two empty periods and the wheels follow
+    the master. Such an attempt is tried again. The judgement itself (_judge) is never relaxed."""
+    over, ticks = int(plant.get("overruns", 0)), int(plant.get("ticks", 0))
+    if over > MAX_OVERRUN_FRACTION * (ticks + over):
+        return f"the plant missed {over} of {ticks + over} deadlines"
+    log = load_log(log_path)
+    window = scenario_window(log)
+    ts = log.messages("PlantPressures")
+    if window is not None and ts.size > 1:
+        sel = ts[(ts >= window[0]) & (ts <= window[1])]
+        gap = float(np.max(np.diff(sel))) if sel.size > 1 else 0.0
+        if gap > 0.010:
+            return f"a {gap * 1e3:.1f} ms gap in PlantPressures"
+    return None
+
+
+def _clean_run(tmp: Path, first: str, ecu_cmd: list[str] | None = None) -> tuple[Path, dict, dict]:
+    """The first of up to three separated launches that no stall of the machine spoilt (see _stalled)."""
+    why = []
+    for attempt in range(3):
+        folder = tmp / f"attempt{attempt}"
+        folder.mkdir()
+        log_path, plant, ecu = _separated(folder, first, ecu_cmd)
+        reason = _stalled(log_path, plant)
+        if reason is None:
+            return log_path, plant, ecu
+        why.append(reason)
+        print(f"attempt {attempt + 1} spoilt by the machine: {reason}")
+    raise AssertionError(f"every attempt was spoilt by a stall of the machine: {why}")
+
+
 def _judge(log_path: Path) -> dict:
     log = load_log(log_path)
     tracking = demand_tracking(log, 3)
@@ -156,7 +193,7 @@ def _judge(log_path: Path) -> dict:
 
 @pytest.mark.parametrize("first", ["plant", "ecu"])
 def test_separated_launch_tracks_in_either_order(tmp_path: Path, first: str) -> None:
-    log_path, plant, ecu = _separated(tmp_path, first)
+    log_path, plant, ecu = _clean_run(tmp_path, first)
     tracking = _judge(log_path)
     assert plant["scenario"]["completed"] and plant["scenario"]["started"]
     assert ecu["safety"]["table"].startswith("nominal")  # no --table: it says so in its summary
@@ -165,7 +202,7 @@ def test_separated_launch_tracks_in_either_order(tmp_path: Path, first: str) -> 
 
 def test_the_ecu_code_path_reads_no_scenario_and_no_plant(tmp_path: Path) -> None:
     """`hil ecu` with every plant/scenario module made unimportable still tracks: it learns all from the bus."""
-    log_path, _, ecu = _separated(tmp_path, "plant", ecu_cmd=[sys.executable, "-c", _BLOCKER])
+    log_path, _, ecu = _clean_run(tmp_path, "plant", ecu_cmd=[sys.executable, "-c", _BLOCKER])
     assert ecu["safety"]["state"] == 2  # safe at the end: the rig stopped sending
     assert ecu["e2e"]["BrakePressureDemand"]["counts"]["OK"] >= 590
     _judge(log_path)

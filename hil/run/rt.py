@@ -115,12 +115,15 @@ class PeriodicLoop:
         sleep = time.sleep
         period = self.period_ns
         margin = self.margin_ns
-        start = clock() if start_ns is None else start_ns
-        self.start_ns = start
         lateness, exec_ns = self.lateness, self.exec_ns
         self._enter_fifo()
         gc.collect()
         gc.freeze()  # the objects made so far never need scanning again: shorter collector pauses
+        # the first deadline is now, after that set-up: the collection takes 10-15 ms in a node process, and
+        # counted from before it the loop began 10-15 deadlines behind (measured: `hil plant` started after
+        # the ECU missed 32-54 deadlines at its start)
+        start = clock() if start_ns is None else start_ns
+        self.start_ns = start
         k = 0
         try:
             while ticks is None or k < ticks:
