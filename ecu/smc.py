@@ -19,7 +19,7 @@ laws below evaluate S in MPa and convert at the edge.
 * no integration while pw cannot rise (``rise_thr_MPa``, ``rise_window``): an inlet valve cannot lower pw,
   so overshoot is not wound into the surface; on readings coarser than the threshold (``reading_lsb_MPa``,
   which the ECU node sets from the DBC) the rise is judged on the period's mean reading over
-  ``rise_window_coarse`` periods, so that a one-step flicker does not count as one.
+  ``coarse_rise_window`` periods, so that a one-step flicker does not count as one.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ class _SmcBase(Controller):
         lsb, thr = self.params.get("reading_lsb_MPa", 0.0), self.params["rise_thr_MPa"]
         self._coarse = lsb > thr  # readings in steps coarser than the rise threshold (_stuck)
         self._rise_thr = max(thr, 0.5 * lsb) if self._coarse else thr
-        window = self.params.get("rise_window_coarse", 1.0) if self._coarse else self.params.get("rise_window", 1.0)
+        window = self.params.get("coarse_rise_window", 1.0) if self._coarse else self.params.get("rise_window", 1.0)
         self._pw_hist: deque[float] = deque(maxlen=int(window) + 1)
         self._pm_hist: deque[float] = deque(maxlen=int(self.params.get("rate_window", 1.0)) + 1)
         self._sat = 0  # -1 / +1 when the previous command was clamped at 0 / I_MAX
@@ -97,7 +97,7 @@ class _SmcBase(Controller):
         on the classic CAN frame) flicker by a whole step while the pressure sits near a step's edge, and
         every upward flick passed for a rise. There the rise is taken from the mean of the period's readings
         (``meas.pw_mean``, which moves by a fraction of a step as the noise dithers the edge) over
-        ``rise_window_coarse`` periods, and must reach half a step."""
+        ``coarse_rise_window`` periods, and must reach half a step."""
         h = self._pw_hist
         h.append(meas.pw_mean if self._coarse and meas.pw_mean is not None else meas.pw)
         if e <= 0.0:
@@ -115,7 +115,7 @@ class _SmcLpdBase(_SmcBase):
     derivative_sign = 1.0  # +1: as printed; -1: corrected
 
     defaults = {"lam": 3.0, "k": 0.1, "int_limit_MPa_s": math.inf, "dpw_filter_s": 0.0, "d_gain": 1.0,
-                "rise_thr_MPa": math.inf, "rise_window": 1.0, "reading_lsb_MPa": 0.0, "rise_window_coarse": 15.0,
+                "rise_thr_MPa": math.inf, "rise_window": 1.0, "reading_lsb_MPa": 0.0, "coarse_rise_window": 15.0,
                 "ff_ref": 0.0, "lead_s": 0.0, "rate_window": 5.0}
 
     def __init__(self, table: CalibrationTable | None = None, **kw: Any) -> None:

@@ -120,7 +120,7 @@ class _VectorSmcBase(VectorLaw):
         lsb, thr = self.p.get("reading_lsb_MPa", 0.0), self.p["rise_thr_MPa"]
         self._coarse = lsb > thr
         self._rise_thr = max(thr, 0.5 * lsb) if self._coarse else thr
-        window = self.p.get("rise_window_coarse", 1.0) if self._coarse else self.p.get("rise_window", 1.0)
+        window = self.p.get("coarse_rise_window", 1.0) if self._coarse else self.p.get("rise_window", 1.0)
         self._pw_hist: deque[np.ndarray] = deque(maxlen=int(window) + 1)
         self._pm_hist: deque[np.ndarray] = deque(maxlen=int(self.p.get("rate_window", 1.0)) + 1)
         self._sat = np.zeros(n, dtype=int)

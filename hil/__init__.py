@@ -49,13 +49,19 @@ def _import_can_without_asammdf() -> None:
 
 
 def _is_cli() -> bool:
-    """This process runs the `hil` command: the console script, or ``python -m hil.cli``."""
+    """This process runs the `hil` command: the console script, or ``python -m hil.cli``.
+
+    Judged on the interpreter's own command line (``sys.orig_argv``): a multiprocessing child of the console
+    script starts with the parent's ``sys.argv`` copied in, and must keep Python's signal defaults (its parent
+    stops it with SIGTERM)."""
     import os
 
     argv = list(getattr(_sys, "orig_argv", None) or [])
-    if "-m" in argv[:-1] and argv[argv.index("-m") + 1] == "hil.cli":
-        return True
-    return bool(_sys.argv) and os.path.basename(_sys.argv[0]) == "hil"
+    if "--multiprocessing-fork" in argv:
+        return False
+    if "-m" in argv[:-1]:
+        return argv[argv.index("-m") + 1] == "hil.cli"
+    return len(argv) > 1 and os.path.basename(argv[1]) == "hil"
 
 
 def _interrupted_at_start_up(signum: int, frame: object) -> None:

@@ -269,7 +269,8 @@ def test_bad_campaign_options(tmp_path: Path, extra: list[str], expected: str) -
     assert not (tmp_path / "c" / "campaign.json").exists()
 
 
-@pytest.mark.parametrize("param", ["lam=-5", "lam=0", "k=1e300", "rise_window=-1", "rise_window=2.5", "k=inf"])
+@pytest.mark.parametrize("param", ["lam=-5", "lam=0", "k=1e300", "rise_window=-1", "rise_window=2.5", "k=inf",
+                                   "coarse_rise_window=0", "coarse_rise_window=2.5", "reading_lsb_MPa=-0.01"])
 def test_a_gain_out_of_its_range_is_one_line(param: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--lockstep", "--duration", "0.5", "--param", param, "--out", "/nonexistent-not-used"]) == 2
     assert "param" in _err(capsys)

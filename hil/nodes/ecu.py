@@ -142,7 +142,7 @@ class EcuNode(Node):
         # per-period sums of each wheel's readings, kept only for a law whose readings are coarse
         coarse = any(getattr(c, "_coarse", False) for c in self.ctrls)
         self._mean_sums: list[float] | None = [0.0] * n if coarse else None
-        self._mean_counts = [0] * n
+        self._mean_counts, self._mean_last = [0] * n, [None] * n  # type: list[int], list[float | None]
         choices = (
             codec.database.get_message_by_name("EcuStatusA").get_signal_by_name("ActiveController").choices
         )
@@ -508,10 +508,10 @@ class EcuNode(Node):
         return max(1, int(round(window / pp_period)))
 
     def _pw_mean(self, ch: int) -> float | None:
-        """The mean of channel ``ch``'s wheel readings this period, for a law that asks (None otherwise)."""
-        if self._mean_sums is None or not self._mean_counts[ch]:
-            return None
-        return self._mean_sums[ch] / self._mean_counts[ch]
+        """Channel ``ch``'s mean wheel reading this period, for a law that asks (else None); without any, the last."""
+        if self._mean_sums is not None and self._mean_counts[ch]:
+            self._mean_last[ch] = self._mean_sums[ch] / self._mean_counts[ch]
+        return self._mean_last[ch]
 
     def _law_pressures(self) -> tuple[float, list[float]]:
         """The pressures the laws get [Pa]: the newest readings, or with ``fit_frames`` > 1 a straight line
