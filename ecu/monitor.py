@@ -167,6 +167,7 @@ class SensorMonitor:
         self._jump_thr = self.p.jump_MPa * MPA
         #: each sensor's step in the frames [Pa] (master, wheels); 0 where unknown
         self._quantum = [*frame_quantum_Pa, *[0.0] * (1 + channels)][: 1 + channels]
+        self._times: tuple[tuple[int, float], list[float], float] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -393,8 +394,9 @@ class SensorMonitor:
         h = self._periods[ch]
         if len(h) < h.maxlen:  # type: ignore[operator]
             return
-        currents = [c for _, _, c in h][1:]
-        if any(c is None for c in currents):
+        currents = [c for _, _, c in h]
+        del currents[0]
+        if None in currents:
             return
         cur = [float(c) for c in currents if c is not None]
         line = self._lines[ch]
@@ -405,16 +407,16 @@ class SensorMonitor:
             self._hi[ch] = self._lo[ch] = 0
             return
         n = len(h)
-        ts = [k * self.period for k in range(n)]
-        tm = sum(ts) / n
+        dts, den = self._window_times(n)
         pws = [pw for _, pw, _ in h]
         pw_mean = sum(pws) / n
-        rise = sum((x - tm) * (y - pw_mean) for x, y in zip(ts, pws)) / sum((x - tm) ** 2 for x in ts) / MPA
-        drop = sum((pm - pw) for pm, pw, _ in list(h)[-3:]) / 3.0 / MPA
+        # the window's least-squares slope; the same sums, in the same order, as written out in full
+        rise = sum([d * (y - pw_mean) for d, y in zip(dts, pws)]) / den / MPA
+        a3, a2, a1 = h[-3], h[-2], h[-1]
+        drop = (0.0 + (a3[0] - a3[1]) + (a2[0] - a2[1]) + (a1[0] - a1[1])) / 3.0 / MPA
         # the bounds: at the window's highest current the valve holds at most its line's drop; while flow rises
-        # through it, at the lowest current it needs at least that line's drop
+        # through it, at the lowest current it needs at least that line's drop (the low side just below)
         r_hi, thr_hi = self._residual(line, i_hi, drop)
-        r_lo, thr_lo = self._residual(line, i_lo, drop)
         # the low side holds only while flow rises through the valve *now*: the drop is the last three periods,
         # so the rise must hold over them too, at their lowest current (after a demand step the wheel rises,
         # then the valve shuts and the wheel stands: the window's rise is the past, not the drop's moment)
@@ -466,6 +468,16 @@ class SensorMonitor:
             r, thr = self._residual(line, i, drop)
             if abs(r) < 0.25 * thr:
                 self._learn(line, i, drop)
+
+    def _window_times(self, n: int) -> tuple[list[float], float]:
+        """The line window's period times less their mean, and the sum of their squares (for ``n`` periods)."""
+        key = (n, self.period)
+        cached = self._times
+        if cached is None or cached[0] != key:
+            ts = [k * self.period for k in range(n)]
+            tm = sum(ts) / n
+            cached = self._times = (key, [x - tm for x in ts], sum((x - tm) ** 2 for x in ts))
+        return cached[1], cached[2]
 
     def _residual(self, line: _Line, i: float, drop: float) -> tuple[float, float]:
         """Measured drop less eq (21)'s line at current ``i`` [MPa], and the threshold there [MPa].

@@ -237,6 +237,7 @@ def _node_child(
             while not go.wait(0.2):
                 if stop.is_set() or os.getppid() != parent:
                     return
+            node.hand_over = node.peer_waits_for()  # as hil run's nodes
             loop = PeriodicLoop(period, spin_margin_s=margin, name=role)
             steps = array("q")
             clock = time.perf_counter_ns
@@ -253,6 +254,7 @@ def _node_child(
                 start_ns=int(start_ns.value) + offset,
                 ticks=int(round(seconds / period)),
                 should_stop=lambda: stop.is_set() or os.getppid() != parent,
+                idle=node.prefetch if role == "ecu" else None,  # as hil run's ECU
             )
             stamps = bus.export()
             stamps["steps"] = steps.tolist()

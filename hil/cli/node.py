@@ -134,6 +134,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
         node.epoch = time.time()
         inj.epoch = node.epoch
+        node.hand_over = node.peer_waits_for()  # real time: the relay passes those frames on at once
         loop = PeriodicLoop(period, name=role)
         print(f"{what}; on {spec.describe()}; Ctrl-C to stop", file=sys.stderr, flush=True)
         fbus = bus if isinstance(bus, FaultBus) else None
@@ -157,7 +158,8 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         interrupted = False
         try:
             loop.run(work, ticks=ticks,
-                     should_stop=(lambda: bool(gone) or node.finished) if role == "plant" else (lambda: bool(gone)))
+                     should_stop=(lambda: bool(gone) or node.finished) if role == "plant" else (lambda: bool(gone)),
+                     idle=node.prefetch if role == "ecu" else None)  # the ECU takes frames as they come
         except KeyboardInterrupt:
             interrupted = True
         stats: dict[str, Any] = loop.stats()

@@ -34,6 +34,7 @@ Safe states:
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from collections import deque
 from typing import Any
@@ -78,6 +79,9 @@ _STATUS_STAT = {
 
 def clamp(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
+
+
+_give_way = getattr(os, "sched_yield", lambda: None)  #: let a ready thread of this priority on this CPU run
 
 
 def frame_channels(n: int, a: str, b: str) -> list[tuple[str, range]]:
@@ -177,6 +181,9 @@ class Node:
         self.raw_handlers: dict[int, Any] = {}
         self._soak_seq = 0
         self.tx_ok = 0  # frames handed to the bus without error (soak frames excluded)
+        #: real time only: after sending one of these frames, give the CPU up (``os.sched_yield``) so that a
+        #: bus relay at this loop's priority on this CPU passes the frame on now, not at the end of the step
+        self.hand_over: frozenset[str] = frozenset()
         self.t = 0.0
         #: this node's own loop period [s] (the plant's tick, the ECU's period; subclasses set it). A call of
         #: :meth:`drain` later than this plus STALL_SLACK_S after the one before is a stall of this node.
@@ -235,7 +242,13 @@ class Node:
             return False
         self.stats["tx"] += 1
         self.tx_ok += 1
+        if name in self.hand_over:
+            _give_way()
         return True
+
+    def peer_waits_for(self) -> frozenset[str]:
+        """The frames whose arrival the other side's step waits for (see :attr:`hand_over`)."""
+        return frozenset()
 
     def send_soak(self, t_s: float) -> None:
         """The test-only sequence frame: uint32 sequence number, uint32 frames sent before it (LE)."""
@@ -282,6 +295,29 @@ class Node:
             take(msg, t_s)
         self._close_cycles(t_s)
 
+    def prefetch(self, t_s: float, wait_s: float) -> bool:
+        """Real time, between steps: take the frames that are waiting, or the first to come within ``wait_s``
+        of wall time, for the step at ``t_s`` (the loop's ``idle``, :class:`hil.run.rt.PeriodicLoop`). The
+        frames and their order are those the step's :meth:`drain` would have taken; only the work moves ahead
+        of the deadline, so the step that follows has less to do before its output. False when this node does
+        not take frames ahead (the default) or its bus failed: the loop then sleeps as without it, and the
+        step's drain counts the bus error."""
+        if not self._prefetching(t_s):
+            return False
+        recv = self.bus.recv
+        try:
+            msg = recv(wait_s)
+            while msg is not None:
+                self._take(msg, t_s)
+                msg = recv(0.0)
+        except can.CanError:
+            return False
+        return True
+
+    def _prefetching(self, t_s: float) -> bool:
+        """Whether :meth:`prefetch` may take frames now for the step at ``t_s`` (and get that step ready)."""
+        return False
+
     def wait_for_frame(self, t_s: float, frame_id: int, stamped_after: float, wait_s: float) -> bool:
         """After :meth:`drain`: wait up to ``wait_s`` of wall time for a frame ``frame_id`` stamped at or after
         ``stamped_after`` [s since the epoch, the frames' timestamps], taking every frame that comes meanwhile as
@@ -299,12 +335,16 @@ class Node:
             if left <= 0.0:
                 break
             try:
-                msg = self.bus.recv(left)
+                msg = self.bus.recv(0.0)
             except can.CanError:
                 self.stats["rx_bus_errors"] += 1
                 break
             if msg is None:
-                break
+                # polled, not waited for in the bus's poll(2): a CPU that goes idle here wakes for the frame
+                # 0.1-0.2 ms later on these VMs (uplink p50 0.28 -> 0.14 ms); the yield lets a thread at this
+                # priority on this CPU (the relay, the plant's loop) run meanwhile
+                _give_way()
+                continue
             self._take(msg, t_s)
             if rx.last_stamp is not None and rx.last_stamp >= stamped_after:
                 return True

@@ -33,7 +33,7 @@ from hil.nodes.base import (
     ecu_side_reception,
     frame_channels,
 )
-from hil.nodes.fit import line_at_newest
+from hil.nodes.fit import default_fit_frames, line_at_newest
 from hil.wire import plausibility
 from hil.wire.codec import Codec
 from hil.wire.e2e_receiver import E2EConfig, SmState
@@ -157,11 +157,13 @@ class EcuNode(Node):
         self.zero = ZeroLearner(1 + n, int(round(zero_window_s / pp_period)))
         self._zero_bad = [False] * n  # channels held off because a sensor zero was refused
         if fit_frames is None:
-            fit_frames = self._default_fit_frames(codec, controller, pp_period)
+            fit_frames = default_fit_frames(codec, controller_input_window(controller), pp_period)
         if not 1 <= int(fit_frames) <= 50:
             raise ConfigError(f"fit_frames {fit_frames}: give 1 (the newest reading) to 50 frames")
         self.fit_frames = int(fit_frames)
         self._wheel_keys = tuple(f"WheelPressure{ch + 1}" for ch in range(n))  # the 1 kHz frame's keys, once
+        self._command_keys = [(name, [(ch, f"CoilCurrentCmd{ch}", f"ValveMode{ch}", f"PwmDuty{ch}") for ch in chans])
+                              for name, chans in frame_channels(n, "ValveCommandA", "ValveCommandB")]
         self._demand_keys = {m: tuple(f"{prefix}{ch + 1}" for ch in range(n)) for m, prefix in
                              (("BrakePressureDemand", "PressureDemand"),
                               ("BrakePressureDemandNext", "PressureDemandNext"))}
@@ -183,6 +185,7 @@ class EcuNode(Node):
         self.pw_frame = [0.0] * 4  #: wheel pressures as decoded from the frame [Pa]
         self.temperature = 20.0
         self._fresh = False
+        self._open_for: float | None = None  #: the step whose frames prefetch has begun to take
         self._empty_periods = 0
         self.demand = [0.0] * 4  #: newest usable demand per channel [Pa]
         self.demand_next = [0.0] * 4  #: the demand one period ahead [Pa] (BrakePressureDemandNext)
@@ -313,6 +316,25 @@ class EcuNode(Node):
             self.event(t_s, "ZERO_REFUSED", which,
                        f"zero out of +-{z.limit / 1e6:g} MPa: sensor faulty, channel held off")
 
+    def peer_waits_for(self) -> frozenset[str]:
+        return frozenset({self._command_keys[-1][0]})  # the period's last command frame: the plant's next tick
+
+    def _open_period(self) -> None:
+        """The period's own state, reset before its first frame is taken (by prefetch or the step's drain)."""
+        self.master_bad_now = False
+        self._fresh = self._demand_fresh = self._next_fresh = False
+        self._ch_bad_now = [False] * self.n
+        if self._mean_sums is not None:  # this period's sums of each wheel's readings
+            self._mean_sums, self._mean_counts = [0.0] * self.n, [0] * self.n
+
+    def _prefetching(self, t_s: float) -> bool:
+        if self.diag is not None and self.diag.calibration is not None:
+            return False  # the calibration routine has the valves and its own frames (hil.nodes.diag)
+        if self._open_for != t_s:
+            self._open_period()
+            self._open_for = t_s
+        return True
+
     def step(self, t_s: float) -> None:
         """One control period at ``t_s`` seconds of this node's time (only events and timeouts use it)."""
         self.t = t_s
@@ -321,13 +343,9 @@ class EcuNode(Node):
             self.diag.step(t_s)
             self.steps += 1
             return
-        self.master_bad_now = False
-        self._fresh = False
-        self._demand_fresh = False
-        self._next_fresh = False
-        self._ch_bad_now = [False] * self.n
-        if self._mean_sums is not None:  # this period's sums of each wheel's readings
-            self._mean_sums, self._mean_counts = [0.0] * self.n, [0] * self.n
+        if self._open_for is None:
+            self._open_period()
+        self._open_for = None
         self.drain(t_s)
         if self.fresh_wait_s > 0.0:  # real time: this tick's PlantPressures may still be on its way (Node)
             self.wait_for_frame(t_s, self._pp.frame_id, self.epoch + t_s - 0.5 * self._pp_period, self.fresh_wait_s)
@@ -490,23 +508,6 @@ class EcuNode(Node):
             self.event(t_s, "SENSOR_FAULT", which, f"{f.kind} ({f.monitor} monitor): {f.detail}; "
                        + ("every channel" if f.sensor == 0 else f"channel {f.sensor}") + " held off")
 
-    #: the fit averages sensor noise; frames coarser than this carry their own rounding instead [MPa]
-    FIT_MAX_STEP_MPA = 0.001
-
-    @classmethod
-    def _default_fit_frames(cls, codec: Codec, controller: str, pp_period: float) -> int:
-        """The law's input window in frames, when the frames carry the sensors' resolution; else 1.
-
-        Measured (tracking, lockstep, smc-lpd, seed 0, true pressure): CAN FD (0.25 kPa) 5.77e-3 newest
-        reading, 4.90e-3 fitted; classic (10 kPa wheel step) 7.49e-3 newest, 8.20e-3 fitted: a line through
-        a staircase of 10-kPa steps only spreads the rounding.
-        """
-        window = controller_input_window(controller)
-        step = codec.database.get_message_by_name("PlantPressures").get_signal_by_name("WheelPressure1").scale
-        if window <= 0.0 or step > cls.FIT_MAX_STEP_MPA:
-            return 1
-        return max(1, int(round(window / pp_period)))
-
     def _pw_mean(self, ch: int) -> float | None:
         """Channel ``ch``'s mean wheel reading this period, for a law that asks (else None); without any, the last."""
         if self._mean_sums is not None and self._mean_counts[ch]:
@@ -559,16 +560,16 @@ class EcuNode(Node):
 
     def _send_frames(self, t_s: float) -> None:
         limited = False
-        for name, channels in frame_channels(self.n, "ValveCommandA", "ValveCommandB"):
+        for name, keys in self._command_keys:
             sig: dict[str, float] = {}
-            for ch in channels:
+            for ch, k_current, k_mode, k_duty in keys:
                 c = self.commands[ch - 1]
                 if not (0.0 <= c.current <= self._i_max and 0.0 <= c.duty <= 1.0):
                     limited = True  # sent saturated to what the frame carries (Node.send); NaN as 0
-                mode = int(c.mode) if int(c.mode) in (0, 1, 2) else 0
-                sig[f"CoilCurrentCmd{ch}"] = c.current if math.isfinite(c.current) else 0.0
-                sig[f"ValveMode{ch}"] = mode
-                sig[f"PwmDuty{ch}"] = c.duty if math.isfinite(c.duty) else 0.0
+                mode = int(c.mode)
+                sig[k_current] = c.current if math.isfinite(c.current) else 0.0
+                sig[k_mode] = mode if mode in (0, 1, 2) else 0
+                sig[k_duty] = c.duty if math.isfinite(c.duty) else 0.0
             self.send(name, sig, t_s)
         if limited:
             self.faults |= FAULT_COMMAND_LIMITED

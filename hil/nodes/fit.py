@@ -3,8 +3,26 @@
 from __future__ import annotations
 
 from collections import deque
+from typing import Any
 
-__all__ = ["line_at_newest"]
+__all__ = ["FIT_MAX_STEP_MPA", "default_fit_frames", "line_at_newest"]
+
+#: the fit averages sensor noise; frames coarser than this carry their own rounding instead [MPa]
+FIT_MAX_STEP_MPA = 0.001
+
+
+def default_fit_frames(codec: Any, window_s: float, pp_period: float) -> int:
+    """The law's input window (``window_s``, the controller's) in frames, when the frames carry the sensors'
+    resolution; else 1.
+
+    Measured (tracking, lockstep, smc-lpd, seed 0, true pressure): CAN FD (0.25 kPa) 5.77e-3 newest
+    reading, 4.90e-3 fitted; classic (10 kPa wheel step) 7.49e-3 newest, 8.20e-3 fitted: a line through
+    a staircase of 10-kPa steps only spreads the rounding.
+    """
+    step = codec.database.get_message_by_name("PlantPressures").get_signal_by_name("WheelPressure1").scale
+    if window_s <= 0.0 or step > FIT_MAX_STEP_MPA:
+        return 1
+    return max(1, int(round(window_s / pp_period)))
 
 
 def line_at_newest(recent: deque[tuple[float, list[float]]], horizon_s: float) -> list[float] | None:

@@ -96,6 +96,7 @@ def node_main(
                 node = EcuNode(bus, codec, sc.channels, controller, table=table, params=opts.params)
                 node.fresh_wait_s = FRESH_WAIT_S
             node.soak = opts.soak
+            node.hand_over = node.peer_waits_for()  # real time: the relay passes those frames on at once
             if activate is None:
                 q.put(ChildMessage(Kind.READY, role, os.getpid(), None))
                 while not go.wait(0.2):
@@ -123,6 +124,8 @@ def node_main(
                     start_ns=start + int(round(offset * 1e9)),
                     ticks=max(0, ticks),
                     should_stop=lambda: stop.is_set() or orphaned(parent),
+                    # the ECU takes its frames as they come between steps (EcuNode.prefetch)
+                    idle=(lambda t, wait: node.prefetch(t + offset, wait)) if role == "ecu" else None,
                 )
             finally:
                 inj.close()

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 __all__ = ["PeriodicLoop", "fifo_disabled"]
 
+IDLE_SLACK_NS = 1_100_000  # an idle call ends this much before the spin: poll(2) rounds its timeout up to a ms
 MAX_SAMPLES = 2_000_000  # timing samples kept (about 33 min at 1 kHz); later ticks are counted, not kept
 
 
@@ -109,13 +110,23 @@ class PeriodicLoop:
         ticks: int | None = None,
         should_stop: Callable[[], bool] | None = None,
         stop_every: int = 10,
+        idle: Callable[[float, float], bool] | None = None,
     ) -> dict[str, object]:
-        """Run the loop; returns :meth:`stats`. ``should_stop`` is polled every ``stop_every`` ticks."""
+        """Run the loop; returns :meth:`stats`. ``should_stop`` is polled every ``stop_every`` ticks.
+
+        ``idle(t_s, wait_s)``, when given, is called instead of sleeping while the loop waits for deadline ``k``
+        (``t_s = k * period``): it may block up to ``wait_s`` seconds (a node waits on its bus and takes the
+        frames as they come, see :meth:`hil.nodes.EcuNode.prefetch`), and it returns False when it has nothing
+        to do, after which the loop sleeps as without it until the next deadline. During the spin it is called
+        with ``wait_s = 0``. Its time is not part of ``exec_us``.
+        """
         clock = time.perf_counter_ns
         sleep = time.sleep
         period = self.period_ns
         margin = self.margin_ns
         lateness, exec_ns = self.lateness, self.exec_ns
+        take = idle
+        t_next = 0.0
         self._enter_fifo()
         gc.collect()
         gc.freeze()  # the objects made so far never need scanning again: shorter collector pauses
@@ -128,11 +139,21 @@ class PeriodicLoop:
         try:
             while ticks is None or k < ticks:
                 deadline = start + k * period
+                busy = take is not None
+                if take is not None:
+                    t_next = k * period * 1e-9
+                    wake = deadline - margin - IDLE_SLACK_NS  # the bus's poll rounds its timeout up to 1 ms
+                    left = wake - clock()
+                    while busy and left > 0:
+                        busy = take(t_next, left * 1e-9) is not False
+                        left = wake - clock()
                 wait = deadline - margin - clock()
                 if wait > 0:
                     sleep(wait * 1e-9)
                 now = clock()
                 while now < deadline:  # bounded: at most the margin plus the sleep's early wake, if any
+                    if busy and take is not None:
+                        busy = take(t_next, 0.0) is not False
                     now = clock()
                 if len(lateness) < MAX_SAMPLES:
                     lateness.append(now - deadline)
