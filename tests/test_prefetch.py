@@ -112,16 +112,21 @@ def test_the_node_yields_after_the_frames_its_peer_waits_for(monkeypatch: pytest
         ecu = EcuNode(ebus, CODEC, channels, "smc-lpd")
         assert ecu.peer_waits_for() == frozenset({last})
     plant = PlantNode(pbus, CODEC, scenario("tracking"))
-    assert plant.peer_waits_for() == frozenset({"PlantPressures"})
-    for k in range(20):
+    assert plant.peer_waits_for() == frozenset()  # the plant keeps its CPU to its own deadline
+    ecu = EcuNode(ebus, CODEC, 3, "smc-lpd")
+    for k in range(40):
+        if k % 10 == 0:
+            ecu.step(k * 0.001)
         plant.step(k * 0.001)
     assert not yields  # lockstep: no hand-over unless real time asks for it
-    plant.hand_over = plant.peer_waits_for()
-    sent_before = plant.stats["tx"]
-    for k in range(20, 40):
+    ecu.hand_over = ecu.peer_waits_for()
+    sent_before = ecu.stats["tx"]
+    for k in range(40, 80):
+        if k % 10 == 0:
+            ecu.step(k * 0.001)
         plant.step(k * 0.001)
-    assert len(yields) == 20  # once per PlantPressures frame, not for the other frames of those ticks
-    assert plant.stats["tx"] - sent_before > 20
+    assert len(yields) == 4  # once per period, after ValveCommandB, not for the period's other frames
+    assert ecu.stats["tx"] - sent_before == 4 * 4
 
 
 class _Delayed(can.BusABC):  # type: ignore[misc]
