@@ -112,7 +112,7 @@ def test_the_node_yields_after_the_frames_its_peer_waits_for(monkeypatch: pytest
         ecu = EcuNode(ebus, CODEC, channels, "smc-lpd")
         assert ecu.peer_waits_for() == frozenset({last})
     plant = PlantNode(pbus, CODEC, scenario("tracking"))
-    assert plant.peer_waits_for() == frozenset()  # the plant keeps its CPU to its own deadline
+    assert plant.peer_waits_for() == frozenset({"PlantPressures"})
     ecu = EcuNode(ebus, CODEC, 3, "smc-lpd")
     for k in range(40):
         if k % 10 == 0:
@@ -127,6 +127,13 @@ def test_the_node_yields_after_the_frames_its_peer_waits_for(monkeypatch: pytest
         plant.step(k * 0.001)
     assert len(yields) == 4  # once per period, after ValveCommandB, not for the period's other frames
     assert ecu.stats["tx"] - sent_before == 4 * 4
+    plant.hand_over = plant.peer_waits_for()
+    yields.clear()
+    sent_before = plant.stats["tx"]
+    for k in range(80, 100):
+        plant.step(k * 0.001)
+    assert len(yields) == 20  # once per PlantPressures frame, not for the tick's other frames
+    assert plant.stats["tx"] - sent_before > 20
 
 
 class _Delayed(can.BusABC):  # type: ignore[misc]

@@ -247,10 +247,7 @@ class Node:
         return True
 
     def peer_waits_for(self) -> frozenset[str]:
-        """The frames to hand over at once (:attr:`hand_over`): those the other side's next step waits for.
-        None for the plant. Its yield after PlantPressures let a waiting ECU step run on the plant's CPU,
-        and the plant then missed its next deadline. Measured: 19 and 22 missed deadlines in a 3 s `hil run`
-        against 2-5 without that yield."""
+        """The frames to hand over at once (:attr:`hand_over`): those the other side's step waits for."""
         return frozenset()
 
     def send_soak(self, t_s: float) -> None:

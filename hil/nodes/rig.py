@@ -188,6 +188,9 @@ class PlantNode(Node):
 
     MAX_CATCH_UP = 50  #: most missed ticks integrated in one call (50 ms of physics, about 10 ms of CPU)
 
+    def peer_waits_for(self) -> frozenset[str]:
+        return frozenset({"PlantPressures"})  # the ECU controls on this tick's sample (Node.wait_for_frame)
+
     def step(self, t_s: float) -> None:
         """One plant tick at time ``t_s``: apply the newest valid commands, integrate, publish.
 
