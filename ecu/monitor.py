@@ -413,7 +413,7 @@ class SensorMonitor:
         # the window's least-squares slope; the same sums, in the same order, as written out in full
         rise = sum([d * (y - pw_mean) for d, y in zip(dts, pws)]) / den / MPA
         a3, a2, a1 = h[-3], h[-2], h[-1]
-        drop = (0.0 + (a3[0] - a3[1]) + (a2[0] - a2[1]) + (a1[0] - a1[1])) / 3.0 / MPA
+        drop = sum([a3[0] - a3[1], a2[0] - a2[1], a1[0] - a1[1]]) / 3.0 / MPA  # sum(): the same rounding on 3.12+
         # the bounds: at the window's highest current the valve holds at most its line's drop; while flow rises
         # through it, at the lowest current it needs at least that line's drop (the low side just below)
         r_hi, thr_hi = self._residual(line, i_hi, drop)

@@ -103,6 +103,90 @@ def test_the_comparison_sees_a_prefetch_that_forgets_the_period(monkeypatch: pyt
     assert ahead["sent"] != plain["sent"]
 
 
+def test_taking_frames_ahead_during_the_calibration_routine_changes_nothing() -> None:
+    # The UDS calibration routine has the valves and its own frames: the ECU takes none ahead while it runs
+    # (without that guard the routine ended with status 4, aborted, instead of 2, completed).
+    import struct
+
+    from udsoncan.client import Client
+
+    from hil.run.diaglink import LockstepIsoTpConnection, LockstepRig, client_config
+
+    def routine(ahead: bool) -> tuple[Any, ...]:
+        rig = LockstepRig(scenario("calibration"), "ol-lpd")
+        plain_tick = rig.tick
+
+        def tick() -> None:
+            plain_tick()
+            if ahead:
+                every = rig.schedule.every
+                rig.ecu.prefetch(((rig.k - 1) // every + 1) * every * rig.schedule.tick, 0.0)
+
+        rig.tick = tick  # type: ignore[method-assign]
+        sent: list[tuple[int, bytes]] = []
+        send = rig.ecu.bus.send
+
+        def tap(msg: can.Message, timeout: float | None = None) -> None:
+            sent.append((msg.arbitration_id, bytes(msg.data)))
+            send(msg, timeout)
+
+        rig.ecu.bus.send = tap  # type: ignore[method-assign]
+        rig.advance(0.3)
+        with Client(LockstepIsoTpConnection(rig), config=client_config()) as c:
+            c.change_session(3)
+            c.start_routine(0x0301)
+            for _ in range(60):
+                rig.advance(0.5)
+                c.tester_present()
+                res = c.get_routine_result(0x0301).service_data.routine_status_record
+                if res[0] != 1:
+                    break
+            rig.advance(0.5)
+        while rig.k % rig.schedule.every:
+            rig.tick()
+        rig.ecu.step(rig.t)
+        return res[0], struct.unpack(">2f", res[1:9]), sent, list(rig.ecu.events), dict(rig.ecu.stats)
+
+    plain, ahead = routine(False), routine(True)
+    assert plain[0] == 2, plain[:2]  # completed
+    assert ahead == plain
+
+
+class _Flaky(can.BusABC):  # type: ignore[misc]
+    """Raises on the first ``fail`` receives (all of them with ``fail=-1``), then passes through."""
+
+    def __init__(self, inner: can.BusABC, fail: int) -> None:
+        self.inner, self.fail = inner, fail
+        super().__init__(channel="flaky")
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.fail:
+            self.fail -= 1
+            raise can.CanOperationError("the bus failed")
+        return self.inner.recv(timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self.recv(timeout), False
+
+
+@pytest.mark.parametrize("fail", [1, -1])
+def test_a_bus_error_met_ahead_is_counted_once_as_the_drain_would(fail: int) -> None:
+    counts = []
+    for ahead in (False, True):
+        ecu = EcuNode(_Flaky(SimHub().bus(), fail), CODEC, 1, "smc-lpd")
+        for period in range(3):
+            if ahead:
+                for _ in range(5):  # a loop calls idle again and again while it waits
+                    ecu.prefetch(period * 0.010, 0.0)
+            ecu.step(period * 0.010)
+        counts.append(ecu.stats["rx_bus_errors"])
+        ecu.bus.shutdown()
+    assert counts[1] == counts[0] == (1 if fail == 1 else 3), counts
+
+
 def test_the_node_yields_after_the_frames_its_peer_waits_for(monkeypatch: pytest.MonkeyPatch) -> None:
     yields: list[int] = []
     monkeypatch.setattr(node_base, "_give_way", lambda: yields.append(1))
@@ -152,9 +236,16 @@ class _Delayed(can.BusABC):  # type: ignore[misc]
         pass
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
+        """As a real bus: waits up to ``timeout`` for the next frame to be due."""
         self.recv_timeouts.append(timeout)
-        if self.queue and self.queue[0][0] <= time.perf_counter():
+        now = time.perf_counter()
+        if self.queue and self.queue[0][0] <= now:
             return self.queue.popleft()[1]
+        if timeout and self.queue and self.queue[0][0] <= now + timeout:
+            time.sleep(self.queue[0][0] - now)
+            return self.queue.popleft()[1]
+        if timeout:
+            time.sleep(timeout)
         return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -174,8 +265,9 @@ def _pressures_frame(stamp: float) -> can.Message:
     raise AssertionError("the plant sent no PlantPressures frame")
 
 
-@pytest.mark.parametrize("wait_s, delay_s, arrives", [(0.050, 0.003, True), (0.002, 0.020, False)])
-def test_waiting_for_the_fresh_frame_polls_until_it_comes_or_the_wait_ends(
+@pytest.mark.parametrize("wait_s, delay_s, arrives", [(0.050, 0.0001, True), (0.050, 0.003, True),
+                                                     (0.002, 0.020, False)])
+def test_waiting_for_the_fresh_frame_polls_then_waits_until_it_comes_or_the_wait_ends(
         wait_s: float, delay_s: float, arrives: bool) -> None:
     bus = _Delayed(delay_s)
     ecu = EcuNode(bus, CODEC, 3, "smc-lpd")
@@ -187,7 +279,13 @@ def test_waiting_for_the_fresh_frame_polls_until_it_comes_or_the_wait_ends(
     assert got is arrives
     assert ecu.stats["rx_waits_in_vain"] == (0 if arrives else 1)
     assert ecu.stats["rx"] == (1 if arrives else 0)
-    assert set(bus.recv_timeouts) == {0.0}  # polled, never a blocking wait in the bus
+    polls = [t for t in bus.recv_timeouts if t == 0.0]
+    blocking = [t for t in bus.recv_timeouts if t != 0.0]
+    assert polls and bus.recv_timeouts[: len(polls)] == polls  # it polls first (yielding in between)...
+    if delay_s < node_base.WAIT_POLL_S:
+        assert not blocking  # ... and a frame that comes meanwhile is taken by a poll
+    else:
+        assert len(blocking) == 1 and 0.0 < blocking[0] <= wait_s - node_base.WAIT_POLL_S + 1e-4, blocking
     if arrives:
         assert delay_s <= took < wait_s
     else:
@@ -209,6 +307,7 @@ def test_the_loop_hands_its_waiting_time_to_idle_and_keeps_its_deadlines() -> No
     stats = loop.run(lambda k, t: steps.append((k, t, clock())) and None, ticks=8, idle=idle)
     assert stats["ticks"] == 8 and stats["overruns"] == 0, stats
     assert len(calls) > 8 * 3  # blocking calls while far from the deadline, polls during the spin
+    assert any(w == 0.0 for _, w, _ in calls) and any(w > 0.0 for _, w, _ in calls)
     for k, t, at in steps[1:]:  # the first deadline is the loop's start: nothing to wait for
         before = [c for c in calls if steps[k - 1][2] < c[2] < at]
         assert before, f"no idle call before step {k}"

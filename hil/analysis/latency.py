@@ -29,9 +29,11 @@ not leak into the figures (``hil bench`` runs both; ``python -m hil.analysis.lat
     Afterwards the stamps are joined by alive counter (0..14, so by counter *and* time: the latest frame
     with that counter sent before it was received; :func:`join_e2e`). Latency = command applied at the
     plant - answered sample handed to the bus by the plant, and it splits into
-    ``uplink`` (sample handed to the bus -> read by the ECU: broker relay plus the wait for the ECU's
-    period), ``ecu`` (read -> command handed to the bus: the control step) and ``downlink`` (command handed
-    to the bus -> read by the plant: broker relay plus the wait for the plant's next tick).
+    ``uplink`` (sample handed to the bus -> read by the ECU: the broker relay; the ECU reads its frames as they
+    come, between its steps too, :meth:`hil.nodes.EcuNode.prefetch`), ``ecu`` (read -> command handed to the
+    bus: the rest of the step, and the wait for the step's deadline when the sample came before it) and
+    ``downlink`` (command handed to the bus -> read by the plant: broker relay plus the wait for the plant's
+    next tick).
 
 Reads the wall clock: for reports, never for assertions.
 """

@@ -83,6 +83,14 @@ def clamp(v: float, lo: float, hi: float) -> float:
 
 _give_way = getattr(os, "sched_yield", lambda: None)  #: let a ready thread of this priority on this CPU run
 
+WAIT_POLL_S = 0.00025
+"""How long :meth:`Node.wait_for_frame` polls the bus (yielding in between) before it blocks in the bus's
+wait for the rest. Polled, the frame is taken as it comes: a vCPU that went idle in poll(2) wakes for it
+0.1-0.2 ms later on these VMs (uplink p50 0.25-0.30 ms blocking, 0.13-0.17 ms polled; docs/performance.md).
+The yield lets a thread at the same FIFO priority on this CPU run (the relay, the plant's loop), but not one
+below it, such as a relay or a driver's thread without SCHED_FIFO, or the kernel's softirq thread: the bound
+keeps what a poll can hold up to 0.25 ms, where the frame is due 0.1-0.3 ms after the deadline."""
+
 
 def frame_channels(n: int, a: str, b: str) -> list[tuple[str, range]]:
     """The A frame carries channels 1-2, the B frame 3-4 (only when the plant has three or more)."""
@@ -184,6 +192,7 @@ class Node:
         #: real time only: after sending one of these frames, give the CPU up (``os.sched_yield``) so that a
         #: bus relay at this loop's priority on this CPU passes the frame on now, not at the end of the step
         self.hand_over: frozenset[str] = frozenset()
+        self._prefetch_bus_error = False
         self.t = 0.0
         #: this node's own loop period [s] (the plant's tick, the ECU's period; subclasses set it). A call of
         #: :meth:`drain` later than this plus STALL_SLACK_S after the one before is a stall of this node.
@@ -289,10 +298,14 @@ class Node:
                 msg = recv(0.0)
             except can.CanError:
                 self.stats["rx_bus_errors"] += 1
+                self._prefetch_bus_error = False
                 break
             if msg is None:
                 break
             take(msg, t_s)
+        if self._prefetch_bus_error:  # a bus error this period's prefetch met and the drain did not
+            self._prefetch_bus_error = False
+            self.stats["rx_bus_errors"] += 1
         self._close_cycles(t_s)
 
     def prefetch(self, t_s: float, wait_s: float) -> bool:
@@ -311,6 +324,7 @@ class Node:
                 self._take(msg, t_s)
                 msg = recv(0.0)
         except can.CanError:
+            self._prefetch_bus_error = True  # counted once, by the step's drain (as if it had hit it there)
             return False
         return True
 
@@ -329,20 +343,23 @@ class Node:
             return False
         if rx.last_stamp is not None and rx.last_stamp >= stamped_after:
             return True
-        deadline = time.perf_counter() + wait_s
+        now = time.perf_counter()
+        deadline = now + wait_s
+        poll_until = now + min(wait_s, WAIT_POLL_S)
         while True:
-            left = deadline - time.perf_counter()
+            now = time.perf_counter()
+            left = deadline - now
             if left <= 0.0:
                 break
+            polling = now < poll_until
             try:
-                msg = self.bus.recv(0.0)
+                msg = self.bus.recv(0.0 if polling else left)
             except can.CanError:
                 self.stats["rx_bus_errors"] += 1
                 break
             if msg is None:
-                # polled, not waited for in the bus's poll(2): a CPU that goes idle here wakes for the frame
-                # 0.1-0.2 ms later on these VMs (uplink p50 0.28 -> 0.14 ms); the yield lets a thread at this
-                # priority on this CPU (the relay, the plant's loop) run meanwhile
+                if not polling:
+                    break
                 _give_way()
                 continue
             self._take(msg, t_s)
