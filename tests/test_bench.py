@@ -18,7 +18,8 @@ KEYS = (
     "lockstep_x_realtime_1ch", "lockstep_x_realtime_4ch",
     "rt_p99_lateness_us", "rt_max_lateness_us", "rt_miss_ratio", "rt_sched_fifo",
     "rt_nofifo_p99_lateness_us", "rt_nofifo_max_lateness_us", "rt_nofifo_miss_ratio", "rt_nofifo_sched_fifo",
-    "e2e_latency_p50_ms", "e2e_latency_p99_ms", "bus_load_500k", "vector_valve_steps_per_s",
+    "e2e_latency_p50_ms", "e2e_latency_p99_ms", "e2e_plant_missed_deadlines", "e2e_commands_lost",
+    "bus_load_500k", "vector_valve_steps_per_s",
     "vector_matches_scalar",
 )
 
@@ -36,6 +37,7 @@ def test_bench_smoke_prints_and_writes_every_key(tmp_path: Path, capsys: pytest.
     assert data["plant_tick_us"] > 0 and data["lockstep_x_realtime_1ch"] > 0
     assert data["rt_nofifo_sched_fifo"] is False  # the child really ran with HIL_NO_FIFO=1
     assert data["e2e_commands"] > 0 and data["e2e_latency_p50_ms"] > 0
+    assert data["e2e_plant_missed_deadlines"] == data["details"]["e2e"]["plant_overruns"] >= 0
     # not timing: deterministic results of the same run
     assert data["vector_matches_scalar"] is True
     assert data["bus_load_500k"] == pytest.approx(0.4887, abs=1e-3)

@@ -12,7 +12,9 @@ What each key means and how it is measured is in docs/performance.md; in short:
 * ``rt_*``: hil.run.rt's loop at 1 kHz with a small work item, in a child process, with SCHED_FIFO where
   permitted and again with ``HIL_NO_FIFO=1`` (``rt_nofifo_*``), see hil.analysis.latency;
 * ``e2e_latency_*``: sensor sample leaving the plant -> ECU command -> applied by the plant, the real nodes
-  as processes on the local bus, see hil.analysis.latency; ``bus_oneway_*``: one frame through the local broker;
+  as processes on the local bus, see hil.analysis.latency, with ``e2e_plant_missed_deadlines`` and
+  ``e2e_commands_lost`` of that run beside them (a VM that takes the plant's CPU away shows there, and every
+  command it delays by a tick shows in the p99); ``bus_oneway_*``: one frame through the local broker;
 * ``bus_load_500k``: worst-case load of the DBC's frames with 4 channels at 500 kbit/s (hil.wire.busload);
 * ``vector_valve_steps_per_s``: plant.vector stepping N toleranced valves at once, best N over a sweep
   (``vector_best_n``); ``vector_matches_scalar``: a short check against the scalar plant;
@@ -389,6 +391,9 @@ def measure(mode: str = "full", progress: Callable[[str], None] | None = None,
     res["e2e_latency_p99_ms"] = e2e["total_ms"]["p99"]
     res["e2e_latency_max_ms"] = e2e["total_ms"]["max"]
     res["e2e_commands"] = e2e["commands"]
+    # what spoilt the run, if anything: a plant that missed ticks moves commands a tick later, whatever the code
+    res["e2e_commands_lost"] = e2e["commands_lost"]
+    res["e2e_plant_missed_deadlines"] = e2e["plant_overruns"]
     res["e2e_sched_fifo"] = e2e["sched_fifo"]
     res["e2e_duration_s"] = m.e2e_s
     res["e2e_others_cpu_share"] = e2e["machine"]["others_cpu_share"]
