@@ -118,7 +118,8 @@ class PeriodicLoop:
         (``t_s = k * period``): it may block up to ``wait_s`` seconds (a node waits on its bus and takes the
         frames as they come, see :meth:`hil.nodes.EcuNode.prefetch`), and it returns False when it has nothing
         to do, after which the loop sleeps as without it until the next deadline. During the spin it is called
-        with ``wait_s = 0``. Its time is not part of ``exec_us``.
+        with ``wait_s = 0``; a frame it takes there may end the spin past the deadline, and that shows in the
+        period error. Its time is not part of ``exec_us``.
         """
         clock = time.perf_counter_ns
         sleep = time.sleep
