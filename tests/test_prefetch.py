@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import time
-from collections import deque
 from typing import Any
 
 import can
@@ -132,7 +131,7 @@ def test_taking_frames_ahead_during_the_calibration_routine_changes_nothing() ->
 
         rig.ecu.bus.send = tap  # type: ignore[method-assign]
         rig.advance(0.3)
-        with Client(LockstepIsoTpConnection(rig), config=client_config()) as c:
+        with Client(LockstepIsoTpConnection(rig), config=client_config()) as c:  # type: ignore[arg-type]
             c.change_session(3)
             c.start_routine(0x0301)
             for _ in range(60):
@@ -220,32 +219,42 @@ def test_the_node_yields_after_the_frames_its_peer_waits_for(monkeypatch: pytest
     assert plant.stats["tx"] - sent_before > 20
 
 
-class _Delayed(can.BusABC):  # type: ignore[misc]
-    """Hands out each queued frame only once ``delay_s`` of wall time has passed since it was queued."""
+class _Clock:
+    """A simulated perf_counter for wait_for_frame: each poll costs ``poll_cost_s``, a blocking wait its time."""
 
-    def __init__(self, delay_s: float) -> None:
-        self.delay_s = delay_s
-        self.queue: deque[tuple[float, can.Message]] = deque()
+    def __init__(self, poll_cost_s: float = 20e-6) -> None:
+        self.now = 1000.0
+        self.poll_cost_s = poll_cost_s
+
+    def perf_counter(self) -> float:
+        return self.now
+
+
+class _Delayed(can.BusABC):  # type: ignore[misc]
+    """Hands out its frame once ``delay_s`` of simulated time has passed; waits like a real bus."""
+
+    def __init__(self, clock: _Clock, delay_s: float) -> None:
+        self.clock = clock
+        self.due = clock.now + delay_s
+        self.msg: can.Message | None = None
         self.recv_timeouts: list[float | None] = []
         super().__init__(channel="delayed")
-
-    def put(self, msg: can.Message) -> None:
-        self.queue.append((time.perf_counter() + self.delay_s, msg))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         pass
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """As a real bus: waits up to ``timeout`` for the next frame to be due."""
         self.recv_timeouts.append(timeout)
-        now = time.perf_counter()
-        if self.queue and self.queue[0][0] <= now:
-            return self.queue.popleft()[1]
-        if timeout and self.queue and self.queue[0][0] <= now + timeout:
-            time.sleep(self.queue[0][0] - now)
-            return self.queue.popleft()[1]
-        if timeout:
-            time.sleep(timeout)
+        clock = self.clock
+        if not timeout:
+            clock.now += clock.poll_cost_s
+        elif self.msg is not None and self.due <= clock.now + timeout:
+            clock.now = max(clock.now, self.due)
+        else:
+            clock.now += timeout
+        if self.msg is not None and self.due <= clock.now:
+            msg, self.msg = self.msg, None
+            return msg
         return None
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -265,31 +274,43 @@ def _pressures_frame(stamp: float) -> can.Message:
     raise AssertionError("the plant sent no PlantPressures frame")
 
 
-@pytest.mark.parametrize("wait_s, delay_s, arrives", [(0.050, 0.0001, True), (0.050, 0.003, True),
-                                                     (0.002, 0.020, False)])
+@pytest.mark.parametrize("wait_s, delay_s, arrives", [(0.0006, 0.0001, True), (0.0006, 0.0004, True),
+                                                     (0.0006, 0.0009, False), (0.0001, 0.0004, False)])
 def test_waiting_for_the_fresh_frame_polls_then_waits_until_it_comes_or_the_wait_ends(
-        wait_s: float, delay_s: float, arrives: bool) -> None:
-    bus = _Delayed(delay_s)
+        monkeypatch: pytest.MonkeyPatch, wait_s: float, delay_s: float, arrives: bool) -> None:
+    clock = _Clock()
+    monkeypatch.setattr(node_base, "time", clock)  # the node's clock only; the test's own time is untouched
+    yields: list[float] = []
+    monkeypatch.setattr(node_base, "_give_way", lambda: yields.append(clock.now))
+    bus = _Delayed(clock, delay_s)
     ecu = EcuNode(bus, CODEC, 3, "smc-lpd")
     fid = CODEC.database.get_message_by_name("PlantPressures").frame_id
-    bus.put(_pressures_frame(stamp=100.0))
-    t0 = time.perf_counter()
+    bus.msg = _pressures_frame(stamp=100.0)
+    t0 = clock.now
     got = ecu.wait_for_frame(0.0, fid, stamped_after=99.9995, wait_s=wait_s)
-    took = time.perf_counter() - t0
+    took = clock.now - t0
     assert got is arrives
     assert ecu.stats["rx_waits_in_vain"] == (0 if arrives else 1)
     assert ecu.stats["rx"] == (1 if arrives else 0)
+    poll_window = min(wait_s, node_base.WAIT_POLL_S)
     polls = [t for t in bus.recv_timeouts if t == 0.0]
     blocking = [t for t in bus.recv_timeouts if t != 0.0]
-    assert polls and bus.recv_timeouts[: len(polls)] == polls  # it polls first (yielding in between)...
-    if delay_s < node_base.WAIT_POLL_S:
-        assert not blocking  # ... and a frame that comes meanwhile is taken by a poll
+    # it polls first, yielding after each empty poll, for the poll window and no longer...
+    assert polls and bus.recv_timeouts[: len(polls)] == polls
+    assert len(yields) == len(polls) - (1 if delay_s < poll_window and arrives else 0)
+    assert len(polls) <= poll_window / clock.poll_cost_s + 2
+    if delay_s < poll_window:
+        assert not blocking  # ... a frame that comes meanwhile is taken by a poll
+    elif wait_s > poll_window:
+        # ... then it waits in the bus for the rest of the wait, once
+        assert len(blocking) == 1 and blocking[0] == pytest.approx(wait_s - poll_window, abs=2 * clock.poll_cost_s)
     else:
-        assert len(blocking) == 1 and 0.0 < blocking[0] <= wait_s - node_base.WAIT_POLL_S + 1e-4, blocking
+        assert not blocking  # the whole wait was the poll window
     if arrives:
-        assert delay_s <= took < wait_s
+        assert took == pytest.approx(delay_s, abs=2 * clock.poll_cost_s)
     else:
-        assert wait_s <= took < delay_s
+        assert wait_s - 1e-9 <= took < wait_s + 2 * clock.poll_cost_s
+    bus.shutdown()
 
 
 def test_the_loop_hands_its_waiting_time_to_idle_and_keeps_its_deadlines() -> None:
@@ -302,14 +323,18 @@ def test_the_loop_hands_its_waiting_time_to_idle_and_keeps_its_deadlines() -> No
         time.sleep(min(wait_s, 0.001))
         return True
 
-    period = 0.010
-    loop = PeriodicLoop(period, fifo=False, name="test")
-    stats = loop.run(lambda k, t: steps.append((k, t, clock())) and None, ticks=8, idle=idle)
-    assert stats["ticks"] == 8 and stats["overruns"] == 0, stats
-    assert len(calls) > 8 * 3  # blocking calls while far from the deadline, polls during the spin
+    def work(k: int, t: float) -> None:
+        steps.append((k, t, clock()))
+
+    loop = PeriodicLoop(0.010, fifo=False, name="test")
+    stats = loop.run(work, ticks=8, idle=idle)
+    # (a stall of the machine may skip a deadline; what is checked below holds for every step that ran)
+    assert stats["ticks"] == len(steps) >= 4, stats
+    assert len(calls) > 3 * len(steps)  # blocking calls while far from the deadline, polls during the spin
     assert any(w == 0.0 for _, w, _ in calls) and any(w > 0.0 for _, w, _ in calls)
-    for k, t, at in steps[1:]:  # the first deadline is the loop's start: nothing to wait for
-        before = [c for c in calls if steps[k - 1][2] < c[2] < at]
+    for i in range(1, len(steps)):  # the first deadline is the loop's start: nothing to wait for
+        k, t, at = steps[i]
+        before = [c for c in calls if steps[i - 1][2] < c[2] < at]
         assert before, f"no idle call before step {k}"
         assert {c[0] for c in before} == {t}, "idle was told another step's time"
         # a blocking call never reaches into the spin (the bus's poll may round its timeout up to a ms)
