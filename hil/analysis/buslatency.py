@@ -16,28 +16,52 @@ from hil.errors import BusError
 from hil.run.children import serve_in_process
 
 
+PROBE_ID = 0x7F0  #: the timed frames
+END_ID = 0x7F1  #: the sender's last frame: how many timed frames it sent
+
+
 def _latency_sender(channel: str, rate_hz: float, count: int, ready: Any) -> None:
     from hil.run.rt import PeriodicLoop
 
+    sent = 0
     with can.Bus(interface=INTERFACE, channel=channel) as bus:
         ready.wait(10.0)
 
         def tick(k: int, _t: float) -> bool:
+            nonlocal sent
             stamp = time.perf_counter_ns()
             bus.send(
-                can.Message(arbitration_id=0x7F0, data=stamp.to_bytes(8, "little"), is_extended_id=False)
+                can.Message(arbitration_id=PROBE_ID, data=stamp.to_bytes(8, "little"), is_extended_id=False)
             )
-            return k + 1 < count
+            sent += 1
+            return k + 1 < count  # k counts deadlines: the loop skips those it overran, and their frames
 
         PeriodicLoop(1.0 / rate_hz, spin_margin_s=0.0003).run(tick)
+        bus.send(can.Message(arbitration_id=END_ID, data=sent.to_bytes(8, "little"), is_extended_id=False))
 
 
-def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int = 200) -> dict[str, float]:
+def collect(bus: can.BusABC, timeout: float = 10.0) -> tuple[list[int], int | None]:
+    """The timed frames' latencies [ns] until the sender's last frame, and the count that frame carries (None
+    when nothing came for ``timeout`` s before it)."""
+    lat: list[int] = []
+    while True:
+        msg = bus.recv(timeout=timeout)
+        if msg is None:
+            return lat, None
+        now = time.perf_counter_ns()
+        if msg.arbitration_id == END_ID:
+            return lat, int.from_bytes(msg.data, "little")
+        lat.append(now - int.from_bytes(msg.data, "little"))
+
+
+def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int = 200) -> dict[str, Any]:
     """One-way latency through a broker, sender and receiver in separate processes [us].
 
     The sender (a spawned process, paced by :class:`hil.run.rt.PeriodicLoop`) puts ``perf_counter_ns()`` into each
     frame; the receiver (this process) subtracts it from its own ``perf_counter_ns()`` on receipt. Both are
-    CLOCK_MONOTONIC on Linux, one clock for every process. The broker runs in a third process. Reads the wall
+    CLOCK_MONOTONIC on Linux, one clock for every process. The broker runs in a third process. The sender's
+    last frame says how many it sent (fewer than ``rate_hz * seconds`` when its loop skipped deadlines), so the
+    receiver stops there and reports ``frames_sent`` and ``frames_lost`` beside the figures. Reads the wall
     clock: for reports, not for assertions.
     """
     import numpy as np
@@ -52,16 +76,11 @@ def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int =
     try:
         channel = info.get(timeout=20.0).payload  # a ChildMessage of kind broker
         count = int(rate_hz * seconds) + warmup
-        lat: list[int] = []
         with can.Bus(interface=INTERFACE, channel=channel) as bus:
             sender = ctx.Process(target=_latency_sender, args=(channel, rate_hz, count, ready), daemon=True)
             sender.start()
             ready.set()
-            while len(lat) < count:
-                msg = bus.recv(timeout=10.0)
-                if msg is None:
-                    break
-                lat.append(time.perf_counter_ns() - int.from_bytes(msg.data, "little"))
+            lat, sent = collect(bus)
         sender.join(10.0)
     finally:
         stop.set()
@@ -77,6 +96,8 @@ def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int =
     return {
         "rate_hz": rate_hz,
         "frames": int(arr.size),
+        "frames_sent": sent,  # None: the sender stopped without its last frame (the figures cover what came)
+        "frames_lost": None if sent is None else sent - len(lat),
         "p50_us": float(np.percentile(arr, 50)),
         "p99_us": float(np.percentile(arr, 99)),
         "max_us": float(arr.max()),
