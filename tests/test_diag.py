@@ -255,3 +255,25 @@ def test_udsoncan_sees_the_status_availability_mask(rig: LockstepRig) -> None:
         resp = c.get_number_of_dtc_by_status_mask(0xFF)
         assert resp.service_data.status_availability.get_byte_as_int() == 0x7F
         assert resp.service_data.dtc_format == udsoncan.Dtc.Format.ISO14229_1
+
+
+def test_a_gain_that_makes_the_readings_coarse_gets_the_period_mean() -> None:
+    """set_gain of reading_lsb_MPa (not a UDS DID; a Python caller's) turns the law's coarse rule on: the node
+    then sums each period's wheel readings for it, as it does for a law built coarse."""
+    r = LockstepRig(scenario("tracking"), "smc-lpd", dbc="dbc/brake_hil_fd.dbc")  # 0.25 kPa readings: not coarse
+    try:
+        law = r.ecu.ctrls[0]
+        seen: list[float | None] = []
+        step = law.step
+        law.step = lambda meas: (seen.append(meas.pw_mean), step(meas))[1]  # type: ignore[method-assign]
+        r.advance(1.0)
+        assert seen and all(m is None for m in seen)
+        assert r.ecu.diag is not None and r.ecu.diag.set_gain("reading_lsb_MPa", 0.02) is None
+        assert law._coarse  # type: ignore[attr-defined]
+        seen.clear()
+        r.advance(0.5)
+        assert len(seen) >= 40 and all(m is not None and math.isfinite(m) for m in seen[1:])
+        assert r.ecu.diag.set_gain("reading_lsb_MPa", 0.0) is None and not law._coarse  # type: ignore[attr-defined]
+        assert r.ecu._mean_sums is None
+    finally:
+        r.close()

@@ -139,10 +139,9 @@ class EcuNode(Node):
             make_controller(controller, period=self.period, **kw, **({} if t is None else {"table": t}))
             for t in tables
         ]
-        # per-period sums of each wheel's readings, kept only for a law whose readings are coarse
-        coarse = any(getattr(c, "_coarse", False) for c in self.ctrls)
-        self._mean_sums: list[float] | None = [0.0] * n if coarse else None
+        self._mean_sums: list[float] | None = None  # per-period sums of each wheel's readings (laws_changed)
         self._mean_counts, self._mean_last = [0] * n, [None] * n  # type: list[int], list[float | None]
+        self.laws_changed()
         choices = (
             codec.database.get_message_by_name("EcuStatusA").get_signal_by_name("ActiveController").choices
         )
@@ -296,8 +295,7 @@ class EcuNode(Node):
         return True
 
     def _standstill(self) -> bool:
-        """The rig holds its standstill: the newest demand frame says wait, with every demand zero, and the ECU
-        has not begun to control (its valves are off)."""
+        """The rig holds its standstill (the newest demand says wait, every demand zero) and the valves are off."""
         return (self.state == STATE_INIT and self._demand_seen and self.rig_state == 0
                 and not any(self.demand[: self.n]))
 
@@ -392,11 +390,9 @@ class EcuNode(Node):
                 self.event(t_s, "RESUME", "ecu", "valid PlantPressures and demand again")
         self._update_channels(t_s)
         self._monitor(t_s)
-        # The reference of this period is the demand half a demand period ahead, the midpoint of PressureDemand
-        # and PressureDemandNext (when both came this period), its rate the step between them. The frame's age
-        # at this step is anywhere in 0..10 ms (the rig's and the ECU's phases are unrelated), so the midpoint
-        # neither lags nor leads on average; measured in lockstep it halves the ramp bias of using either end
-        # (docs/hil.md). Without a fresh look-ahead: the demand now, and the law estimates the rate itself.
+        # The reference: the demand half a demand period ahead, between PressureDemand and PressureDemandNext (both
+        # fresh this period) by the frame's age (_look_ahead_fraction), its rate the step between them; measured in
+        # lockstep it halves the ramp bias of either end (docs/hil.md). Else the demand now; the law finds the rate.
         look_ahead = self._next_fresh and self._demand_fresh
         rates: list[float | None] = [None] * self.n
         if look_ahead:
@@ -448,8 +444,7 @@ class EcuNode(Node):
 
     def forget_fault(self, t_s: float, kind: str, sensor: int) -> None:
         """After a ClearDiagnosticInformation of one monitor finding (``kind``, ``sensor``): the channels it held
-        off, and no other finding holds, are given back; the monitors test it again (a fault still there is
-        found again)."""
+        off, and no other finding holds, are given back; the monitors test it again (and find it if still there)."""
         mon = self.monitor
         if mon is None or (kind, sensor) not in mon.found:
             return
@@ -481,8 +476,8 @@ class EcuNode(Node):
         self.event(t_s, "RESET", "ecu", why)
 
     def _monitor(self, t_s: float) -> None:
-        """Run the model-based sensor monitors over the period just past (ecu.monitor); a sensor fault they
-        find holds its channel off (every channel, for the master sensor) until a reset or a clear."""
+        """The model-based sensor monitors over the period just past (ecu.monitor): a sensor fault they find holds
+        its channel off (every channel, for the master sensor) until a reset or a clear."""
         mon = self.monitor
         if mon is None:
             return
@@ -508,6 +503,12 @@ class EcuNode(Node):
             self.event(t_s, "SENSOR_FAULT", which, f"{f.kind} ({f.monitor} monitor): {f.detail}; "
                        + ("every channel" if f.sensor == 0 else f"channel {f.sensor}") + " held off")
 
+    def laws_changed(self) -> None:
+        """Sum each period's wheel readings (the laws' pw_mean) while a law reads them coarse: built, UDS write."""
+        coarse = any(getattr(c, "_coarse", False) for c in self.ctrls)
+        if coarse != (self._mean_sums is not None):
+            self._mean_sums, self._mean_counts = ([0.0] * self.n if coarse else None), [0] * self.n
+
     def _pw_mean(self, ch: int) -> float | None:
         """Channel ``ch``'s mean wheel reading this period, for a law that asks (else None); without any, the last."""
         if self._mean_sums is not None and self._mean_counts[ch]:
@@ -527,11 +528,10 @@ class EcuNode(Node):
     def _look_ahead_fraction(self, t_s: float) -> float:
         """How far from PressureDemand towards PressureDemandNext this period's reference lies (0..1).
 
-        The reference is the demand half a demand period before now: the frame's age (this step's time
-        minus the bus timestamp of the demand frame) less half a period, over the period. With the rig's and
-        the ECU's phases unrelated the age is anywhere in 0..10 ms, and a fixed fraction would make the
-        reference jump between two frames whenever the phase sits near a frame boundary. When the age is not
-        plausible (timestamps from another clock, e.g. an adapter's hardware clock) the midpoint is used.
+        The reference is the demand half a demand period before now: the frame's age (this step's time minus the
+        demand frame's bus timestamp) less half a period, over the period. The rig's and the ECU's phases are
+        unrelated, so the age is anywhere in 0..10 ms, and a fixed fraction would jump between two frames whenever
+        the phase sits near a frame boundary. An implausible age (another clock, e.g. an adapter's) gives the midpoint.
         """
         stamp = self._demand_stamp
         if stamp is None:
