@@ -197,6 +197,11 @@ def test_separated_launch_tracks_in_either_order(tmp_path: Path, first: str) -> 
     tracking = _judge(log_path)
     assert plant["scenario"]["completed"] and plant["scenario"]["started"]
     assert ecu["safety"]["table"].startswith("nominal")  # no --table: it says so in its summary
+    # the ECU's time 0 is its loop's first deadline, so the demand frames' ages are plausible: with the epoch
+    # taken before the loop's set-up (17 ms earlier, measured) every one of them was not, and the reference
+    # fell back to the midpoint of the two demand frames
+    bad_ages = ecu["node"].get("demand_age_implausible", 0)
+    assert bad_ages <= 0.05 * ecu["ticks"], f"{bad_ages} implausible demand ages in {ecu['ticks']} ECU periods"
     print(f"{first} first: RMSE by channel {tracking['rmse_MPa_by_channel']} MPa over {tracking['span_s']} s")
 
 

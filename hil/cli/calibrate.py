@@ -107,10 +107,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                              master_timeout_s=args.master_timeout, progress=say)
         say(f"{args.channels} channel(s), currents {', '.join(f'{c:g}' for c in node.currents_mA)} mA; on "
             f"{spec.describe()}; acting as the ECU (no other ECU may run); Ctrl-C aborts (nothing is written)")
-        node.epoch = time.time()
         loop = PeriodicLoop(node.period, name="calibrate")
+
+        def on_start(start_ns: int) -> None:  # the node's time 0 is the loop's first deadline, in wall time
+            node.epoch = time.time() - (time.perf_counter_ns() - start_ns) * 1e-9
+
         try:
-            loop.run(lambda k, t: node.step(t))
+            loop.run(lambda k, t: node.step(t), on_start=on_start)
         except KeyboardInterrupt:
             if node.phase not in ("stop", "done") or node.error is not None:
                 node.abort(node.t, CalibrationAborted(

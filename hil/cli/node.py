@@ -132,8 +132,6 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             node.fresh_wait_s = FRESH_WAIT_S
             period = Schedule.from_codec(codec).ecu_period
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
-        node.epoch = time.time()
-        inj.epoch = node.epoch
         node.hand_over = node.peer_waits_for()  # real time: the relay passes those frames on at once
         loop = PeriodicLoop(period, name=role)
         print(f"{what}; on {spec.describe()}; Ctrl-C to stop", file=sys.stderr, flush=True)
@@ -155,9 +153,12 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         ticks = None
         if role == "ecu" and duration is not None:
             ticks = int(round(duration / period))
+        def on_start(start_ns: int) -> None:  # the node's time 0 is the loop's first deadline, in wall time
+            node.epoch = inj.epoch = time.time() - (time.perf_counter_ns() - start_ns) * 1e-9
+
         interrupted = False
         try:
-            loop.run(work, ticks=ticks,
+            loop.run(work, ticks=ticks, on_start=on_start,
                      should_stop=(lambda: bool(gone) or node.finished) if role == "plant" else (lambda: bool(gone)),
                      idle=node.prefetch if role == "ecu" else None)  # the ECU takes frames as they come
         except KeyboardInterrupt:

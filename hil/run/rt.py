@@ -111,6 +111,7 @@ class PeriodicLoop:
         should_stop: Callable[[], bool] | None = None,
         stop_every: int = 10,
         idle: Callable[[float, float], bool] | None = None,
+        on_start: Callable[[int], None] | None = None,
     ) -> dict[str, object]:
         """Run the loop; returns :meth:`stats`. ``should_stop`` is polled every ``stop_every`` ticks.
 
@@ -120,6 +121,10 @@ class PeriodicLoop:
         to do, after which the loop sleeps as without it until the next deadline. During the spin it is called
         with ``wait_s = 0``; a frame it takes there may end the spin past the deadline, and that shows in the
         period error. Its time is not part of ``exec_us``.
+
+        ``on_start(start_ns)`` is called once the loop has taken its start instant (``perf_counter_ns``, after
+        the FIFO and collector set-up), before the first deadline: a node sets its epoch from it, so that its
+        time ``t`` is the wall time ``epoch + t`` of its deadlines.
         """
         clock = time.perf_counter_ns
         sleep = time.sleep
@@ -136,6 +141,8 @@ class PeriodicLoop:
         # the ECU missed 32-54 deadlines at its start)
         start = clock() if start_ns is None else start_ns
         self.start_ns = start
+        if on_start is not None:
+            on_start(start)
         k = 0
         try:
             while ticks is None or k < ticks:
