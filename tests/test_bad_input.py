@@ -280,3 +280,12 @@ def test_a_gain_out_of_its_range_is_one_line(param: str, capsys: pytest.CaptureF
 def test_scenario_and_table_files_are_read_with_a_bound(option: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--lockstep", option, "/dev/zero", "--out", "/nonexistent-not-used"]) == 2
     assert "not a regular file" in _err(capsys)
+
+
+def test_version_is_answered(capsys: pytest.CaptureFixture[str]) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"hil (brake-hil) {version('brake-hil')}"

@@ -40,5 +40,6 @@ def test_collect_without_the_last_frame_says_so() -> None:
 def test_measure_latency_accounts_for_every_frame_sent() -> None:
     res = measure_latency(500.0, 0.4, warmup=10)
     assert res["frames_sent"] is not None
-    assert res["frames"] + 10 + res["frames_lost"] == res["frames_sent"]
+    assert res["warmup_frames"] == 10
+    assert res["frames"] + res["warmup_frames"] + res["frames_lost"] == res["frames_sent"]
     assert 0 < res["p50_us"] <= res["p99_us"] <= res["max_us"]

@@ -208,14 +208,18 @@ def test_standalone_plant_and_ecu_on_a_local_bus(tmp_path: Path) -> None:
         base = [sys.executable, "-m", "hil.cli"]
         bus = ["--bus", "local", "-c", broker.channel]
         rec = subprocess.Popen([*base, "record", *bus, "--duration", "3", "--out", str(tmp_path / "r.log")],
-                               cwd=ROOT, env=env)  # fmt: skip
+                               cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        assert rec.stderr is not None
+        ready = rec.stderr.readline()  # the recorder says it is on the bus before any rig is started
+        assert ready.startswith("recording ") and "r.log" in ready, ready
         plant = subprocess.Popen([*base, "plant", *bus, "--duration", "2"], cwd=ROOT, env=env,
                                  stdout=subprocess.PIPE, text=True)  # fmt: skip
         ecu_cmd = [*base, "ecu", *bus, "--controller", "smc", "--duration", "2"]
         ecu = subprocess.run(ecu_cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         out, _ = plant.communicate(timeout=60)
-        rec.wait(timeout=60)
-    assert plant.returncode == 0 and ecu.returncode == 0 and rec.returncode == 0
+        _, rec_err = rec.communicate(timeout=60)
+    assert plant.returncode == 0 and ecu.returncode == 0 and rec.returncode == 0, rec_err
+    assert "frames received" in rec_err
     stats = json.loads(out)
     # Timing is not judged here (FIFO off, the ECU starting up beside it): that the nodes ran and talked is.
     # (a loaded 2-core VM without FIFO can lose a third of the ticks to overruns; they are counted, not judged)

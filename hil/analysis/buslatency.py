@@ -15,7 +15,6 @@ from hil.bus.record import INTERFACE
 from hil.errors import BusError
 from hil.run.children import serve_in_process
 
-
 PROBE_ID = 0x7F0  #: the timed frames
 END_ID = 0x7F1  #: the sender's last frame: how many timed frames it sent
 
@@ -95,7 +94,8 @@ def measure_latency(rate_hz: float = 1000.0, seconds: float = 3.0, warmup: int =
         raise BusError("no frames came back through the local bus; is loopback TCP available?")
     return {
         "rate_hz": rate_hz,
-        "frames": int(arr.size),
+        "frames": int(arr.size),  # the figures' frames: those after the first ``warmup_frames``
+        "warmup_frames": min(warmup, len(lat)),
         "frames_sent": sent,  # None: the sender stopped without its last frame (the figures cover what came)
         "frames_lost": None if sent is None else sent - len(lat),
         "p50_us": float(np.percentile(arr, 50)),

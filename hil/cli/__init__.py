@@ -28,12 +28,22 @@ COMMANDS = {
 }
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("brake-hil")
+    except PackageNotFoundError:  # run from a checkout that was never installed
+        return "not installed (run from a source tree)"
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The full parser, or (``command`` given and known) the parser of that command's module only."""
     import importlib
 
     parser = _Parser(prog="hil", description="Brake-pressure HIL emulator over CAN.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    parser.add_argument("--version", action="version", version=f"hil (brake-hil) {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     wanted = [COMMANDS[command]] if command in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
     for module in wanted:

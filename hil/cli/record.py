@@ -57,6 +57,9 @@ def cmd_record(args: argparse.Namespace) -> int:
 
         writer, keep = _open_log(out)
         rec = RecorderNode(bus, writer)
+        print(f"recording {spec.describe()} -> {out}; "
+              + ("Ctrl-C to stop" if duration is None else f"for {duration:g} s (Ctrl-C stops it sooner)"),
+              file=sys.stderr, flush=True)
         failure: HilError | None = None
         write_error: OSError | None = None
         try:

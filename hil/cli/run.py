@@ -27,7 +27,7 @@ from hil.errors import ConfigError
 
 def add_subparser(sub: Any) -> None:
     p = sub.add_parser(
-        "run", help="plant + ECU + recorder over CAN; writes candump.log, summary.json, report.png"
+        "run", help="plant + ECU + recorder over CAN; writes candump.log, summary.json, report.png, events.jsonl"
     )
     p.add_argument("--controller", default="smc-lpd", help="controller name or 'all' (default: smc-lpd)")
     scenario_options(p, "seconds to run (default: the scenario's duration)")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,6 +63,14 @@ class Case:
     bound_ms: float | None = None  #: the reaction must come within this
     horizon_s: float = 0.06
     note: str = ""
+
+
+def case_folder(name: str) -> str:
+    """A case's folder name: lower case, alphanumerics and single dashes, a value's sign spelt out (``+0.3`` and
+    ``-0.3`` must not share a folder), at most 40 characters."""
+    spelt = re.sub(r"(?<![\w.])([+-])(?=\d)", lambda m: " plus " if m.group(1) == "+" else " minus ", name)
+    slug = re.sub(r"[^a-z0-9]+", "-", spelt.lower()).strip("-")
+    return slug[:40].rstrip("-")
 
 
 def _at(i: int, base: float = 1.0, step: float = 0.1, phase_ms: tuple[int, ...] = (0, 3, 5, 7, 9)) -> float:
@@ -483,10 +492,7 @@ def run_matrix(out: Path, *, controller: str = "smc-lpd", scenario_name: str = "
     if realtime and spec is None:
         spec = resolve_bus()
     for n, case in enumerate(cases if cases is not None else CASES, 1):
-        slug = "".join(ch if ch.isalnum() else "-" for ch in case.name.lower()).strip("-")
-        while "--" in slug:
-            slug = slug.replace("--", "-")
-        run_dir = out / f"{n:02d}-{slug[:40]}"
+        run_dir = out / f"{n:02d}-{case_folder(case.name)}"
         schedule = FaultSchedule(case.faults, source=case.name)
         if realtime:
             info = run_realtime(sc, controller, run_dir, spec, table, duration, False,
