@@ -218,25 +218,3 @@ def test_receive_own_messages_echoes_in_bus_order() -> None:
             other = b.recv(2.0)
             assert other is not None and other.arbitration_id == 0x20 and other.is_rx  # others: a normal frame
             assert b.recv(0.2) is None  # and b, without the option, never hears itself
-
-
-def test_stamps_follow_the_monotonic_clock_not_a_slewed_wall_clock(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The broker's stamps are its start's wall time plus monotonic time since: a wall clock that time
-    synchronisation slews during a run does not stretch the intervals in the log (the nodes keep time on the
-    monotonic clock)."""
-    real_time, mono0 = time.time, time.monotonic()
-    # the system's wall clock runs 20 % fast (a slew far beyond any real one, so it cannot hide in jitter)
-    monkeypatch.setattr(time, "time", lambda: real_time() + 0.2 * (time.monotonic() - mono0))
-    with Broker().start() as broker, LocalBus(broker.channel) as a, LocalBus(broker.channel) as b:
-        _wait_clients(broker, 2)
-        a.send(_msg(0x300, b"\x00"))
-        first = b.recv(2.0)
-        m_first = time.monotonic()
-        time.sleep(0.5)
-        a.send(_msg(0x300, b"\x01"))
-        second = b.recv(2.0)
-        m_second = time.monotonic()
-    assert first is not None and second is not None
-    assert abs(first.timestamp - real_time()) < 5.0  # still wall time
-    # each stamp lies between its send and its receipt, so the intervals agree to well under the 20 % (0.1 s)
-    assert second.timestamp - first.timestamp == pytest.approx(m_second - m_first, abs=0.05)

@@ -49,24 +49,6 @@ _CLIENT_HISTORY = 64  # departed clients kept in stats["clients"]
 _FLOODS_MAX = 100
 
 
-def steady_wall_clock() -> Callable[[], float]:
-    """A wall clock that runs at CLOCK_MONOTONIC's rate: the wall time of the call, plus monotonic time since.
-
-    The broker stamps every frame with it. The nodes keep their schedules on the monotonic clock, so the log
-    must measure intervals on that clock too: the system's wall clock is slewed by time synchronisation (one
-    run here saw it 0.5 % fast for minutes, and a 6 s window of evenly sent frames measured 6.03 s in the
-    log). The stamps stay wall time to within the slew over one run; a step of the system clock during the
-    run does not show in them.
-    """
-    wall0 = time.time()
-    mono0 = time.monotonic()
-
-    def now() -> float:
-        return wall0 + (time.monotonic() - mono0)
-
-    return now
-
-
 @dataclass(eq=False)  # hashable by identity (kept in a set while paused)
 class _Client:
     sock: socket.socket
@@ -119,7 +101,7 @@ class Broker:
         stall_timeout: float = STALL_TIMEOUT_S,
         max_rate: float = MAX_RATE_FPS,
         listen_backlog: int = LISTEN_BACKLOG,
-        clock: Callable[[], float] | None = None,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         host = check_host(host, allow_remote)
         try:
@@ -136,7 +118,7 @@ class Broker:
         self.stall_timeout = stall_timeout
         self.max_rate = max_rate
         self._budget = max(1, int(max_rate * RATE_WINDOW_S)) if max_rate else 0
-        self._clock = steady_wall_clock() if clock is None else clock
+        self._clock = clock
         self._t0 = time.monotonic()
         self._sel = selectors.DefaultSelector()
         self._sel.register(self._listener, selectors.EVENT_READ, None)

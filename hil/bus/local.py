@@ -5,9 +5,7 @@ the ECU and the recorder still need to be separate processes on one shared bus. 
 
 * :class:`Broker` listens on a TCP port of 127.0.0.1 and relays every frame one client sends to every other
   client (never back to the sender, as on a CAN bus without local echo), stamped with the broker's receive
-  time, so the broker's clock plays the part of the kernel's receive timestamps. That clock is wall time
-  advancing at the monotonic clock's rate (:func:`hil.bus.broker.steady_wall_clock`), the clock the nodes'
-  loops keep time on.
+  time, so the broker's clock plays the part of the kernel's receive timestamps.
 * :class:`LocalBus` is a :class:`can.BusABC`; ``can.Bus(interface="hil-local", channel="127.0.0.1:PORT")``
   opens one once this module is imported (it registers itself with python-can below).
 
