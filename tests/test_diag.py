@@ -275,5 +275,9 @@ def test_a_gain_that_makes_the_readings_coarse_gets_the_period_mean() -> None:
         assert len(seen) >= 40 and all(m is not None and math.isfinite(m) for m in seen[1:])
         assert r.ecu.diag.set_gain("reading_lsb_MPa", 0.0) is None and not law._coarse  # type: ignore[attr-defined]
         assert r.ecu._mean_sums is None
+        r.advance(0.5)
+        # coarse again: until a period has brought readings there is no mean, not the one from before
+        assert r.ecu.diag.set_gain("reading_lsb_MPa", 0.02) is None
+        assert r.ecu._pw_mean(0) is None
     finally:
         r.close()

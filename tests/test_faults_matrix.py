@@ -80,7 +80,7 @@ def test_every_case_has_a_folder_of_its_own_and_a_sign_is_spelt_out() -> None:
     from hil.run.faultmatrix import CASES, case_folder
 
     folders = [case_folder(c.name) for c in CASES]
-    assert len(set(folders)) == len(folders)  # +0.3 and -0.3 MPa shared a name before
+    assert len(set(folders)) == len(folders)  # +0.3 and -0.3 MPa differed only in their numbers before
     assert case_folder("sensor bias -0.3 MPa on wheel 1") == "sensor-bias-minus-0-3-mpa-on-wheel-1"
     assert case_folder("sensor drift +10 MPa/s on wheel 1") == "sensor-drift-plus-10-mpa-s-on-wheel-1"
     assert case_folder("ECU bus-off 100 ms (emulated)") == "ecu-bus-off-100-ms-emulated"  # a dash in a word

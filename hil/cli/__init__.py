@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from hil.errors import HilError
 from hil.run import interrupts
@@ -28,13 +29,18 @@ COMMANDS = {
 }
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+class _Version(argparse.Action):
+    """``--version``: the installed distribution's version, looked up only when asked (it costs ~20 ms)."""
 
-    try:
-        return version("brake-hil")
-    except PackageNotFoundError:  # run from a checkout that was never installed
-        return "not installed (run from a source tree)"
+    def __call__(self, parser: argparse.ArgumentParser, *_: Any) -> None:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            text = version("brake-hil")
+        except PackageNotFoundError:  # run from a checkout that was never installed
+            text = "not installed (run from a source tree)"
+        print(f"hil (brake-hil) {text}")
+        parser.exit(0)
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -43,9 +49,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
     parser = _Parser(prog="hil", description="Brake-pressure HIL emulator over CAN.")
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
-    parser.add_argument("--version", action="version", version=f"hil (brake-hil) {_version()}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="show the installed version and exit")
     sub = parser.add_subparsers(dest="command", required=True)
-    wanted = [COMMANDS[command]] if command in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
+    if command == "--version":  # nothing but the version: no subcommand's module is needed
+        wanted = []
+    else:
+        wanted = [COMMANDS[command]] if command in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
     for module in wanted:
         importlib.import_module(f"hil.cli.{module}").add_subparser(sub)
     return parser
@@ -53,7 +62,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    command = next((a for a in argv if not a.startswith("-")), None)
+    command = next((a for a in argv if not a.startswith("-")), "--version" if argv == ["--version"] else None)
     interrupts.install()
     try:
         parser = build_parser(command)  # imports most of the package: a Ctrl-C here is an interrupt too

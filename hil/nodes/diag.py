@@ -219,7 +219,7 @@ class EcuDiagnostics:
         for c in node.ctrls:
             c.params[name] = float(value)
             c.reset()
-        node.laws_changed()  # a law may now read its wheel pressures coarse, or no longer
+        node.laws_changed()  # a law may now read its wheel pressures coarse, or no longer (a Python caller's names)
         node.event(node.t, "GAIN", "ecu", f"{name} = {value:g} (written over UDS)")
         return None
 

@@ -163,9 +163,8 @@ class EcuNode(Node):
         self._wheel_keys = tuple(f"WheelPressure{ch + 1}" for ch in range(n))  # the 1 kHz frame's keys, once
         self._command_keys = [(name, [(ch, f"CoilCurrentCmd{ch}", f"ValveMode{ch}", f"PwmDuty{ch}") for ch in chans])
                               for name, chans in frame_channels(n, "ValveCommandA", "ValveCommandB")]
-        self._demand_keys = {m: tuple(f"{prefix}{ch + 1}" for ch in range(n)) for m, prefix in
-                             (("BrakePressureDemand", "PressureDemand"),
-                              ("BrakePressureDemandNext", "PressureDemandNext"))}
+        self._demand_keys = {m: tuple(f"{prefix}{ch + 1}" for ch in range(n)) for m, prefix in (
+            ("BrakePressureDemand", "PressureDemand"), ("BrakePressureDemandNext", "PressureDemandNext"))}
         self._pp_period = pp_period
         # the newest readings (bus time, [pm, pw1..]) the laws' pressures are fitted to
         self._recent: deque[tuple[float, list[float]]] = deque(maxlen=self.fit_frames)
@@ -504,10 +503,11 @@ class EcuNode(Node):
                        + ("every channel" if f.sensor == 0 else f"channel {f.sensor}") + " held off")
 
     def laws_changed(self) -> None:
-        """Sum each period's wheel readings (the laws' pw_mean) while a law reads them coarse: built, UDS write."""
+        """Sum each period's wheel readings (the laws' pw_mean) while a law reads them coarse (built, set_gain)."""
         coarse = any(getattr(c, "_coarse", False) for c in self.ctrls)
-        if coarse != (self._mean_sums is not None):
+        if coarse != (self._mean_sums is not None):  # no mean from before the change is handed on
             self._mean_sums, self._mean_counts = ([0.0] * self.n if coarse else None), [0] * self.n
+            self._mean_last = [None] * self.n
 
     def _pw_mean(self, ch: int) -> float | None:
         """Channel ``ch``'s mean wheel reading this period, for a law that asks (else None); without any, the last."""

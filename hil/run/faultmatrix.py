@@ -66,8 +66,9 @@ class Case:
 
 
 def case_folder(name: str) -> str:
-    """A case's folder name: lower case, alphanumerics and single dashes, a value's sign spelt out (``+0.3`` and
-    ``-0.3`` must not share a folder), at most 40 characters."""
+    """A case's folder name after its number: lower case, alphanumerics and single dashes, at most 40 characters,
+    a value's sign spelt out (``plus-0-3``, ``minus-0-3``: the folders of +0.3 and -0.3 MPa differ by more than
+    their numbers)."""
     spelt = re.sub(r"(?<![\w.])([+-])(?=\d)", lambda m: " plus " if m.group(1) == "+" else " minus ", name)
     slug = re.sub(r"[^a-z0-9]+", "-", spelt.lower()).strip("-")
     return slug[:40].rstrip("-")

@@ -141,10 +141,10 @@ class PeriodicLoop:
         # the ECU missed 32-54 deadlines at its start)
         start = clock() if start_ns is None else start_ns
         self.start_ns = start
-        if on_start is not None:
-            on_start(start)
         k = 0
         try:
+            if on_start is not None:  # in the try: the FIFO policy and the collector are restored if it raises
+                on_start(start)
             while ticks is None or k < ticks:
                 deadline = start + k * period
                 busy = take is not None
