@@ -216,6 +216,28 @@ def test_tracking_rmse_holds_the_newest_reference(tmp_path: Path) -> None:
     assert tracking_rmse(small, "WheelPressure1", "PressureRef1", t1=1.2) == pytest.approx(0.0)
 
 
+def test_tracking_leaves_out_frames_that_fail_their_crc(tmp_path: Path) -> None:
+    # Samples 1.0, 1.0 against a reference of 1.0, and between them a PlantPressures frame whose payload was
+    # corrupted on the wire (its CRC fails): decoded, it reads garbage. A receiver discards it; so does the RMSE.
+    def frame(t: float, name: str, signals: dict[str, float]) -> can.Message:
+        data = CODEC.encode(name, signals, 0)
+        return can.Message(timestamp=t, arbitration_id=CODEC.frame_id(name), is_extended_id=False, data=data)
+
+    corrupt = frame(0.7, "PlantPressures", {"WheelPressure1": 1.0})
+    corrupt.data[2] ^= 0x3F  # WheelPressure1 is bits 12..21: 1.0 MPa no longer
+    messages = [
+        frame(0.0, "EcuStatusA", {"PressureRef1": 1.0}),
+        frame(0.5, "PlantPressures", {"WheelPressure1": 1.0}),
+        corrupt,
+        frame(1.0, "PlantPressures", {"WheelPressure1": 1.0}),
+    ]
+    small = load_log(_write_log(tmp_path / "crc.log", messages), CODEC)
+    assert len(small.crc_failures) == 1 and len(small.series("WheelPressure1")[1]) == 3  # still decoded
+    assert abs(small.series("WheelPressure1")[1][1] - 1.0) > 0.1  # ... and the value is garbage
+    assert len(small.series("WheelPressure1", checked=True)[1]) == 2
+    assert tracking_rmse(small, "WheelPressure1", "PressureRef1") == pytest.approx(0.0, abs=1e-9)
+
+
 def test_assert_tracking_rmse(log: candump.Log) -> None:
     assert assert_tracking_rmse(log, "WheelPressure1", "PressureRef1", 0.05) < 0.05
     with pytest.raises(AssertionError) as info:

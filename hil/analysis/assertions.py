@@ -149,7 +149,7 @@ def assert_signal_in_band(
 
 def _reference(log: Log, reference: str | tuple[Array, Array]) -> tuple[Array, Array, str]:
     if isinstance(reference, str):
-        rt, rv = log.series(reference)
+        rt, rv = log.series(reference, checked=True)
         return rt, rv, reference
     rt, rv = (np.asarray(a, dtype=float) for a in reference)
     if rt.shape != rv.shape or rt.ndim != 1:
@@ -163,7 +163,7 @@ def _tracking_errors(
     log: Log, signal: str, reference: str | tuple[Array, Array], t0: float | None, t1: float | None
 ) -> tuple[Array, Array, str]:
     require_time_order(log, f"tracking {signal}")
-    t, v = log.series(signal)
+    t, v = log.series(signal, checked=True)  # a frame that fails its CRC carries no reading
     rt, rv, ref_name = _reference(log, reference)
     mask = _window(t, t0, t1)
     t, v = t[mask], v[mask]
@@ -186,7 +186,8 @@ def tracking_rmse(
     t1: float | None = None,
 ) -> float:
     """Root-mean-square of ``signal`` minus ``reference`` (a signal name or (t, v) arrays) on the signal's
-    timestamps, the reference held from its newest sample. Samples before the first reference are skipped.
+    timestamps, the reference held from its newest sample. Samples before the first reference are skipped, and
+    so are frames whose E2E CRC fails (as a receiver discards them; they are in ``log.crc_failures``).
     """
     _, err, _ = _tracking_errors(log, signal, reference, t0, t1)
     return float(np.sqrt(np.mean(err**2)))

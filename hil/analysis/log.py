@@ -100,11 +100,15 @@ class Log:
         good = known & ~bad
         self._index: dict[str, np.ndarray[Any, Any]] = {}
         crc_bad: list[np.ndarray[Any, Any]] = []
+        self._crc_ok: dict[str, np.ndarray[Any, Any]] = {}  # per E2E message with a bad CRC: which frames pass
         for k, name in enumerate(names):
             ix = np.flatnonzero(good & (msg_of == k))
             self._index[name] = ix
             if codec.has_e2e(name) and len(ix):
-                crc_bad.append(ix[~_crc_ok(codec.frame_id(name), self._message_rows(name, ix))])
+                ok = _crc_ok(codec.frame_id(name), self._message_rows(name, ix))
+                if not ok.all():
+                    self._crc_ok[name] = ok
+                    crc_bad.append(ix[~ok])
         self._crc_ix = np.sort(np.concatenate(crc_bad)) if crc_bad else np.empty(0, dtype=np.intp)
 
     def _message_rows(self, name: str, ix: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
@@ -240,13 +244,15 @@ class Log:
             raise LogError(f"{self.path}: the DBC has no message '{name}'; {hint}")
         return name
 
-    def messages(self, name: str) -> Array:
-        """Timestamps of every decoded frame of message ``name``, file order (empty if the log has none)."""
+    def messages(self, name: str, *, checked: bool = False) -> Array:
+        """Timestamps of every decoded frame of message ``name``, file order (empty if the log has none);
+        ``checked``: only those whose E2E CRC passes (a receiver discards the others)."""
         name = self._message(name)
         t = self._times.get(name)
         if t is None:
             t = self._times[name] = self._t[self._index[name]]
-        return t
+        ok = self._crc_ok.get(name) if checked else None
+        return t if ok is None else t[ok]
 
     def counts(self) -> dict[str, int]:
         """Number of decoded frames per DBC message, zero for messages absent from the log."""
@@ -273,8 +279,9 @@ class Log:
         hint = f"; did you mean '{close[0]}'?" if close else ""
         raise LogError(f"{self.path}: no signal '{signal}' in the DBC{hint}")
 
-    def series(self, signal: str) -> tuple[Array, Array]:
-        """(t, v) of ``signal`` in physical units, one sample per decoded frame of its message."""
+    def series(self, signal: str, *, checked: bool = False) -> tuple[Array, Array]:
+        """(t, v) of ``signal`` in physical units, one sample per decoded frame of its message; ``checked``: only
+        the frames whose E2E CRC passes (corrupt frames are decoded too, and their values are garbage)."""
         message, bare = self.locate(signal)
         values = self._signal.get((message, bare))
         if values is None:
@@ -288,7 +295,8 @@ class Log:
                     rows = self._rows[self._index[message]]
                     payload = self._payload[message] = np.ascontiguousarray(rows).view("<u8").reshape(-1)
                 values = self._signal[(message, bare)] = _decode_signal(payload, sig)
-        return self.messages(message), values
+        ok = self._crc_ok.get(message) if checked else None
+        return (self.messages(message), values) if ok is None else (self.messages(message)[ok], values[ok])
 
     def unit(self, signal: str) -> str:
         """The DBC unit of ``signal`` ('' when it has none)."""

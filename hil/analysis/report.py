@@ -5,7 +5,8 @@ Everything here is computed from ``candump.log`` alone, read once with :func:`hi
 describe what went over the bus. RMSE pairing rule (:func:`hil.analysis.candump.tracking_rmse`): each WheelPressureN
 sample is compared with the newest PressureDemandN (the rig's demand, BrakePressureDemand) at or before its
 timestamp, over the scenario window: from the first demand frame with RigState run to the last demand frame
-of the scenario (:func:`scenario_window`). A log without demand frames (recorded before they existed) is
+of the scenario (:func:`scenario_window`). Frames whose E2E CRC fails are left out of both, as a receiver discards
+them (``samples_failing_crc`` counts the wheel frames left out). A log without demand frames (recorded before they existed) is
 judged against the ECU's PressureRefN over the whole log instead, and the summary says which.
 """
 
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,7 +30,8 @@ RIG_RUN, RIG_END = 1, 2
 def scenario_window(log: candump.Log) -> tuple[float, float] | None:
     """(t0, t1) of the rig's scenario in log time: the first BrakePressureDemand frame with RigState run, and
     one demand period after the last frame with RigState run (or the end frame). None if the rig never ran."""
-    t, state = log.series("RigState") if "BrakePressureDemand" in log.counts() else (np.empty(0), np.empty(0))
+    t, state = (log.series("RigState", checked=True) if "BrakePressureDemand" in log.counts()
+                else (np.empty(0), np.empty(0)))
     running = np.nonzero((state == RIG_RUN) | (state == RIG_END))[0]
     if running.size == 0:
         return None
@@ -49,10 +52,13 @@ def demand_tracking(log: candump.Log, channels: int) -> dict[str, object] | None
     t0, t1 = window
     by_ch = [candump.tracking_rmse(log, f"WheelPressure{ch}", f"PressureDemand{ch}", t0=t0, t1=t1)
              for ch in range(1, channels + 1)]
-    wheel_t = log.messages("PlantPressures")
-    n = int(np.count_nonzero((wheel_t >= t0) & (wheel_t <= t1)))
+    def in_window(ts: np.ndarray[Any, Any]) -> int:
+        return int(np.count_nonzero((ts >= t0) & (ts <= t1)))
+
+    n = in_window(log.messages("PlantPressures", checked=True))
     return {"window_s": [round(t0, 6), round(t1, 6)], "span_s": round(t1 - t0, 6), "channels": channels,
-            "samples": n, "rmse_MPa_by_channel": by_ch, "rmse_MPa": float(np.mean(by_ch)),
+            "samples": n, "samples_failing_crc": in_window(log.messages("PlantPressures")) - n,
+            "rmse_MPa_by_channel": by_ch, "rmse_MPa": float(np.mean(by_ch)),
             "reference": "PressureDemandN (BrakePressureDemand), newest at or before each sample"}
 
 
