@@ -146,6 +146,21 @@ def cut_to_whole_lines(fd: int) -> int:
     return lines
 
 
+def cut_log_back(path: str | os.PathLike[str]) -> int | None:
+    """:func:`cut_to_whole_lines` on the file at ``path`` (a log whose writer failed, e.g. on a full disk);
+    the number of lines kept, or None when the file could not be opened or cut."""
+    try:
+        fd = os.open(path, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
+    except OSError:
+        return None
+    try:
+        return cut_to_whole_lines(fd)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+
+
 LOCK_NAME = ".hil-lock"  #: the file in an output folder whose flock a run holds while it writes there
 _held_locks: dict[str, int] = {}  #: folder (resolved) -> descriptor of its lock file, in this process
 

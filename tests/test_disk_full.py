@@ -66,11 +66,11 @@ def _only_error(stderr: str) -> str:
     return lines[0]
 
 
-def _run_into(out: Path) -> subprocess.CompletedProcess[str]:
+def _run_into(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     marker = uuid.uuid4().hex
     try:
         return subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", "3", "--out", str(out),
-                               "--no-progress"], cwd=ROOT, env=marker_env(marker), capture_output=True, text=True,
+                               "--no-progress", *extra], cwd=ROOT, env=marker_env(marker), capture_output=True, text=True,
                               timeout=150)
     finally:
         for pid in marked_pids(marker):
@@ -92,6 +92,25 @@ def test_a_run_into_a_full_disk_is_one_error_line_exit_2_whole_lines_and_a_summa
     _whole_lines(out / "candump.log")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed", summary["status"]  # not the "running" of the run's start
+    assert any("No space left on device" in p for p in summary["problems"]), summary["problems"]
+    assert not (out / ".hil-summary-reserve").exists()
+
+
+@pytest.mark.parametrize("mode", [["--lockstep"], ["--lockstep", "--bus", "local"]], ids=["in-process", "processes"])
+def test_a_lockstep_run_into_a_full_disk_is_the_same(small_disk: Path, mode: list[str]) -> None:
+    """The same in simulated time: in one process the run stops at the failed write (it was a traceback, with
+    summary.json left "running" and half a line at the end of the log), across processes the recorder cuts
+    its log back."""
+    import json
+
+    out = small_disk / "run"
+    res = _run_into(out, *mode)
+    assert res.returncode == 2, res.stderr[-3000:]
+    line = _only_error(res.stderr)
+    assert "No space left on device" in line and "summary" in line, line
+    _whole_lines(out / "candump.log")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed", summary["status"]
     assert any("No space left on device" in p for p in summary["problems"]), summary["problems"]
     assert not (out / ".hil-summary-reserve").exists()
 

@@ -113,12 +113,27 @@ def run_lockstep(
                     node.step(t)
             return step
 
+        write_error: OSError | None = None
         try:
             simulate(sched, ticks, before=events, ecu=stepper("ecu"), plant=stepper("plant"),
                      after=lambda k, t: recorder.drain())
+        except OSError as err:  # the log or faults.jsonl could not be written (a full disk): the run stops here
+            write_error = err
         finally:
-            writer.stop()
-            inj.close()
+            for close in (writer.stop, inj.close):  # after a failed write, stop fails again and still closes
+                try:
+                    close()
+                except OSError as err:
+                    write_error = write_error or err
+    problems: list[str] = []
+    if write_error is not None:
+        from hil.files import cut_log_back
+
+        kept = cut_log_back(log)
+        problems.append(f"writing the run's files failed ({write_error.strerror or write_error}) after "
+                        f"{recorder.frames} frames: the run stopped there; "
+                        + (f"{log.name} keeps {kept} whole lines" if kept is not None
+                           else f"{log.name}'s last line could not be cut back and may be incomplete"))
     for role, node in nodes.items():
         if node is not None:
             reports[role].append(node_report(node))
@@ -143,6 +158,7 @@ def run_lockstep(
         "recorder": {"frames": recorder.frames},
         "nodes": nodes,
         "injections": inj.records,
+        "problems": problems,
     }
 
 

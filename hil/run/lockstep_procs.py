@@ -65,10 +65,16 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
 
                 q.put(ChildMessage(Kind.READY, role, pid))
                 try:
-                    frames = record_lockstep(link, write, sched.every, start_timeout=READY_TIMEOUT_S + timeout,
-                                             flush=writer.file.flush)
-                finally:
-                    writer.stop()
+                    try:
+                        frames = record_lockstep(link, write, sched.every, start_timeout=READY_TIMEOUT_S + timeout,
+                                                 flush=writer.file.flush)
+                    finally:
+                        writer.stop()  # after a failed write this fails again and still closes the file
+                except OSError:  # a full disk: the last write stopped mid-line; a cut line is no frame
+                    from hil.files import cut_log_back
+
+                    cut_log_back(log_path)
+                    raise
                 from hil.bus.kernel import socket_drops
 
                 done: dict[str, Any] = {"frames": frames, "link": link.report()}
