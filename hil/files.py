@@ -146,6 +146,15 @@ def cut_to_whole_lines(fd: int) -> int:
     return lines
 
 
+def check_removable(paths: list[Path], option: str = "--out") -> None:
+    """ConfigError, before anything is removed, when one of the output files a run would replace is a directory
+    (or anything else ``unlink`` cannot remove): nothing of the user's is deleted to make room for a file."""
+    for p in paths:
+        if p.is_dir() and not p.is_symlink():
+            raise ConfigError(f"{option} {p.parent}: {p.name} there is a directory, where this run writes a file; "
+                              "remove or rename it, or choose another folder")
+
+
 def cut_log_back(path: str | os.PathLike[str]) -> int | None:
     """:func:`cut_to_whole_lines` on the file at ``path`` (a log whose writer failed, e.g. on a full disk);
     the number of lines kept, or None when the file could not be opened or cut."""

@@ -239,6 +239,20 @@ def test_offline_empty_out_is_refused(tmp_path: Path, command: str) -> None:
 
 
 @pytest.mark.parametrize(
+    ("argv", "taken"),
+    [(["run", "--lockstep", "--duration", "0.2"], "candump.log"),
+     (["run", "--lockstep", "--duration", "0.2"], "events.jsonl"),
+     (_OFFLINE["campaign"], "rmse.npy")],
+)
+def test_an_output_file_name_taken_by_a_directory_is_one_line(tmp_path: Path, argv: list[str], taken: str) -> None:
+    out = tmp_path / "out"
+    (out / taken).mkdir(parents=True)
+    (out / taken / "mine.txt").write_text("keep me\n")
+    _only_error(_offline(*argv, "--out", str(out)), f"{taken} there is a directory", "remove or rename it")
+    assert (out / taken / "mine.txt").read_text() == "keep me\n"
+
+
+@pytest.mark.parametrize(
     ("json_path", "expected"),
     [("{tmp}", "is a directory"), ("{tmp}/absent/bench.json", "does not exist"),
      ("/proc/hil-cannot-be-here.json", "cannot write the file"), ("", "--json '' is empty")],

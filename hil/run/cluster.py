@@ -54,6 +54,9 @@ def rmse_store(dest: Path | None, rows: int, n: int) -> Iterator[RmseStore]:
     if dest is None:
         yield RmseStore(np.full((rows, n), np.nan))
         return
+    from hil.files import check_removable
+
+    check_removable([dest / name for name in OUTPUTS])
     for name in OUTPUTS:
         (dest / name).unlink(missing_ok=True)
     tmp = dest / ".rmse.npy.tmp"

@@ -103,13 +103,14 @@ def clear_outputs(out: Path, controllers: list[str]) -> list[str]:
     Takes the folder's lock first (:func:`hil.files.lock_out_dir`, released by the run's last
     :func:`write_summary`): a second run into a folder a run is writing into ends here, before it touches
     anything, with one line naming the first run's pid."""
-    from hil.files import lock_out_dir
+    from hil.files import check_removable, lock_out_dir
 
     lock_out_dir(out)
     removed = []
-    for d in [out, *[out / c for c in sorted({*ALL_CONTROLLERS, *controllers})]]:
-        if not d.is_dir():
-            continue
+    folders = [d for d in [out, *[out / c for c in sorted({*ALL_CONTROLLERS, *controllers})]] if d.is_dir()]
+    check_removable([d / name for d in folders for name in RUN_OUTPUTS]
+                    + [f for d in folders for f in d.glob("faults.*.jsonl")])
+    for d in folders:
         for name in RUN_OUTPUTS:
             f = d / name
             if f.exists() or f.is_symlink():
