@@ -154,6 +154,8 @@ def test_check_log_reads_a_good_log(capsys: pytest.CaptureFixture[str]) -> None:
         ("[[fault]]\nkind = \"drop\"\nmessage = \"Nope\"\nat = 1\n", "message 'Nope' is not in the DBC"),
         ("not toml at all [[[\n", "not valid TOML"),
         ("[[fault]]\nkind = \"drop\"\nmessage = \"PlantPressures\"\nat = 1\ncount = 0\n", "at least 1"),
+        # after the run's end (6.3 s with the standstill): it was accepted, never injected, and the run said ok
+        ("[[fault]]\nkind = \"sensor_stuck\"\nchannel = 1\nat = 50\n", "at = 50 s is not before the run's end"),
     ],
 )
 def test_bad_faults_file(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, expected: str) -> None:

@@ -284,11 +284,16 @@ class FaultSchedule:
             raise FaultError(f"{p}: 'seed' must be an integer")
         return cls.from_dicts(entries, str(p), seed, codec)
 
-    def validate(self, codec: Any, channels: int | None = None) -> None:
+    def validate(self, codec: Any, channels: int | None = None, run_s: float | None = None) -> None:
         """Check message names against the DBC (``load`` does it when given the codec) and, with ``channels``
-        (the scenario's wheel channels), that every sensor fault is on a channel the scenario has."""
+        (the scenario's wheel channels), that every sensor fault is on a channel the scenario has; with ``run_s``
+        (the run's length in node time, standstill included), that every fault begins before the run ends."""
         for i, f in enumerate(self.faults):
             _check(f, f"{self.source}: fault {i + 1}", codec, channels)
+            if run_s is not None and f.at >= run_s:
+                raise FaultError(f"{self.source}: fault {i + 1} ({f.kind}): at = {f.at:g} s is not before the run's "
+                                 f"end ({run_s:g} s from its start, the standstill included): it would never be "
+                                 "injected; give an earlier `at` or a longer --duration")
 
     def events(self) -> Iterator[Fault]:
         """Every repetition as a fault of its own, in time order, generated lazily (one repetition at a time).

@@ -41,9 +41,9 @@ def run_lockstep(
     out_dir.mkdir(parents=True, exist_ok=True)
     codec = Codec(load_database(dbc))
     schedule: FaultSchedule = faults if faults is not None else FaultSchedule()
-    schedule.validate(codec, channels=sc.channels)
-    hub = SimHub()
     duration = sc.duration if duration is None else duration
+    schedule.validate(codec, channels=sc.channels, run_s=sc.node_time(duration))
+    hub = SimHub()
     sched = Schedule.from_codec(codec)  # the periods of the DBC: PlantPressures' tick, ValveCommandA's period
     ticks = sched.ticks(sc.node_time(duration))  # the rig's standstill, then the scenario
     wall = time.perf_counter()

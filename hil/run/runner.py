@@ -214,7 +214,7 @@ def run(
     dbc_path = None if dbc is None else str(dbc)
     codec = Codec(load_database(dbc_path))  # a bad DBC fails here, before any process starts
     if faults is not None:
-        faults.validate(codec, channels=sc.channels)
+        faults.validate(codec, channels=sc.channels, run_s=sc.node_time(duration))
     if spec is None and not lockstep:
         spec = resolve_bus()
     opts = RunOptions(faults=faults, dbc=dbc_path, params=params or None)
