@@ -213,7 +213,7 @@ def test_task_keys_are_unique_to_each_campaign() -> None:
     import dask.distributed
 
     real = dask.distributed.as_completed
-    dask.distributed.as_completed = lambda fs: iter(fs)  # type: ignore[assignment]
+    dask.distributed.as_completed = _AllDone  # type: ignore[assignment]
     try:
         for duration in (6.0, 2.0):
             cluster.run_tasks(run_chunk, (_Client(), {"engine": "dask", "workers": 1, "scheduler": "x"}), ["pwm"],
@@ -221,3 +221,41 @@ def test_task_keys_are_unique_to_each_campaign() -> None:
     finally:
         dask.distributed.as_completed = real
     assert len(keys) == 2 and keys[0] != keys[1]
+
+
+class _AllDone:
+    """dask's as_completed over futures that are all finished: one batch, then empty."""
+
+    def __init__(self, futures: Any) -> None:
+        self.left = list(futures)
+
+    def is_empty(self) -> bool:
+        return not self.left
+
+    def next_batch(self, block: bool = True) -> list[Any]:
+        batch, self.left = self.left, []
+        return batch
+
+
+class _NoneDone(_AllDone):
+    def next_batch(self, block: bool = True) -> list[Any]:
+        return []  # tasks that wait for ever: no worker takes them
+
+
+@pytest.mark.parametrize("lost", ["workers", "scheduler"])
+def test_a_cluster_that_lost_its_workers_or_scheduler_is_given_up_on(monkeypatch: pytest.MonkeyPatch,
+                                                                      lost: str) -> None:
+    """Every worker died (the campaign waited for ever, silent) or the scheduler is gone: one ConfigError."""
+    from hil.run import cluster
+
+    class _Client:
+        def scheduler_info(self) -> dict[str, Any]:
+            if lost == "scheduler":
+                raise OSError("Timed out trying to connect to tcp://127.0.0.1:1")
+            return {"workers": {}}
+
+    monkeypatch.setattr(cluster, "NO_WORKERS_S", 0.5)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match="no worker for 0.5 s" if lost == "workers" else "lost the Dask scheduler"):
+        list(cluster._as_completed_while_workers(_Client(), _NoneDone([object()]), "tcp://127.0.0.1:1"))
+    assert time.monotonic() - t0 < 5.0

@@ -70,8 +70,8 @@ def _run_into(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     marker = uuid.uuid4().hex
     try:
         return subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", "3", "--out", str(out),
-                               "--no-progress", *extra], cwd=ROOT, env=marker_env(marker), capture_output=True, text=True,
-                              timeout=150)
+                               "--no-progress", *extra], cwd=ROOT, env=marker_env(marker), capture_output=True,
+                              text=True, timeout=150)
     finally:
         for pid in marked_pids(marker):
             os.kill(pid, 9)

@@ -6,8 +6,8 @@ describe what went over the bus. RMSE pairing rule (:func:`hil.analysis.candump.
 sample is compared with the newest PressureDemandN (the rig's demand, BrakePressureDemand) at or before its
 timestamp, over the scenario window: from the first demand frame with RigState run to the last demand frame
 of the scenario (:func:`scenario_window`). Frames whose E2E CRC fails are left out of both, as a receiver discards
-them (``samples_failing_crc`` counts the wheel frames left out). A log without demand frames (recorded before they existed) is
-judged against the ECU's PressureRefN over the whole log instead, and the summary says which.
+them (``samples_failing_crc`` counts the wheel frames left out). A log without demand frames (recorded before they
+existed) is judged against the ECU's PressureRefN over the whole log instead, and the summary says which.
 """
 
 from __future__ import annotations

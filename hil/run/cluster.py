@@ -82,6 +82,39 @@ def rmse_store(dest: Path | None, rows: int, n: int) -> Iterator[RmseStore]:
 Put = Callable[[int, int, np.ndarray], None]
 
 
+NO_WORKERS_S = 10.0
+"""A cluster that has had no worker for this long while tasks wait is given up on (it would wait for ever)."""
+
+
+def _as_completed_while_workers(dask_client: Any, done: Any, where: str) -> Iterator[Any]:
+    """The futures of ``done`` (a dask ``as_completed``) as they finish; ConfigError when the cluster has had no
+    worker for :data:`NO_WORKERS_S` (every worker died or was stopped) or the scheduler cannot be reached."""
+    import time
+
+    last_worker = checked = time.monotonic()
+    while not done.is_empty():
+        batch = done.next_batch(block=False)
+        if batch:
+            yield from batch
+            continue
+        time.sleep(0.05)
+        now = time.monotonic()
+        if now - checked < 1.0:
+            continue
+        checked = now
+        try:
+            workers = len(dask_client.scheduler_info().get("workers", {}))
+        except (OSError, TimeoutError) as err:
+            raise ConfigError(f"lost the Dask scheduler at {where} ({err}); the campaign's results so far "
+                              "are not written") from err
+        if workers:
+            last_worker = now
+        elif now - last_worker > NO_WORKERS_S:
+            raise ConfigError(f"the Dask cluster at {where} has had no worker for {NO_WORKERS_S:g} s while "
+                              f"tasks wait; start `dask worker {where}` again (the campaign's results so far "
+                              "are not written)")
+
+
 @contextlib.contextmanager
 def engine(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, dict[str, Any]]]:
     """Where the tasks will run, connected before anything is computed or any file is touched: (a Dask client or
@@ -122,7 +155,7 @@ def run_tasks(task: Callable[..., np.ndarray], where: tuple[Any, dict[str, Any]]
             meta[key] = (row, first, count)
     where_s = info["scheduler"]
     try:
-        for fut in as_completed(futures):
+        for fut in _as_completed_while_workers(dask_client, as_completed(futures), where_s):
             row, first, count = meta[fut.key]
             try:
                 values = fut.result()
@@ -132,8 +165,13 @@ def run_tasks(task: Callable[..., np.ndarray], where: tuple[Any, dict[str, Any]]
                 raise ConfigError(f"a worker of the Dask cluster at {where_s} cannot import this package "
                                   f"({err}); install brake-hil in the workers' environment") from err
             except Exception as err:  # noqa: BLE001 - a task's failure on the cluster, said in one line
+                if "scheduler-connection-lost" in str(err):
+                    raise ConfigError(f"lost the Dask scheduler at {where_s} (the connection closed); the "
+                                      "campaign's results so far are not written") from err
+                hint = ("; the scheduler, too, must be able to import brake-hil: install it where `dask scheduler` "
+                        "runs" if "deserializ" in str(err).lower() else "")
                 raise ConfigError(f"a campaign task failed on the Dask cluster at {where_s}: "
-                                  f"{type(err).__name__}: {err}") from err
+                                  f"{type(err).__name__}: {err}{hint}") from err
             put(row, first, np.asarray(values, dtype=np.float64))
             progress(count * ticks_per_valve)
             fut.release()
@@ -160,10 +198,19 @@ def client(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, str]]:
         except (OSError, TimeoutError, ValueError) as err:
             raise ConfigError(f"--scheduler {scheduler}: cannot reach it ({err}); is `dask scheduler` running "
                               "there?") from err
+        except TypeError as err:  # tls:// without dask's TLS settings (no ssl context to connect with)
+            raise ConfigError(f"--scheduler {scheduler}: a TLS scheduler needs dask's TLS settings "
+                              f"(distributed.comm.tls.* in the dask config: ca-file, client cert and key) ({err}); "
+                              "set them, or use the scheduler's tcp:// address") from err
+        # the client logs a lost scheduler as tracebacks; the campaign says it in one line (run_tasks)
+        log = logging.getLogger("distributed.client")
+        level = log.level
+        log.setLevel(logging.CRITICAL)
         try:
             yield c, scheduler
         finally:
             c.close()
+            log.setLevel(level)
         return
     # Its processes start with SIGINT ignored (they keep that across exec): a Ctrl-C in the terminal reaches the
     # whole process group, and the driver alone must take it, then close the cluster.
