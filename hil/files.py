@@ -146,6 +146,19 @@ def cut_to_whole_lines(fd: int) -> int:
     return lines
 
 
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``: a write that fails (a full
+    disk) leaves the old file whole and no partial new one; the OSError is the caller's to report."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, p)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def check_removable(paths: list[Path], option: str = "--out") -> None:
     """ConfigError, before anything is removed, when one of the output files a run would replace is a directory
     (or anything else ``unlink`` cannot remove): nothing of the user's is deleted to make room for a file."""

@@ -37,7 +37,9 @@ def save_table(path: str | os.PathLike[str], entries: list[dict[str, Any]], temp
                **meta: Any) -> None:
     """Write a table file (entries from :func:`table_entry`)."""
     doc = {"temperature_C": temperature_C, **meta, "channels": entries}
-    Path(path).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    from hil.files import write_text_atomic
+
+    write_text_atomic(path, json.dumps(doc, indent=2) + "\n")  # a failed write keeps the old table whole
 
 
 def _num(where: str, key: str, v: Any) -> float:

@@ -143,3 +143,22 @@ def test_record_on_a_full_disk_cuts_the_log_back_to_whole_lines(small_disk: Path
     kept = _whole_lines(log)
     assert sent * 49 > 200 * 1024, sent  # the feed did fill the disk
     assert "No space left on device" in line and f"keeps the first {kept} frames, whole lines" in line, line
+
+
+def test_an_atomic_write_that_fills_the_disk_keeps_the_old_file(small_disk: Path) -> None:
+    """`hil bench --json`, calibration tables, faults.json, soak.json: a write that fails on a full disk leaves
+    the previous file whole (it was cut to what fitted) and no temporary file behind."""
+    import errno
+
+    from hil.files import write_text_atomic
+
+    target = small_disk / "bench.json"
+    target.write_text('{"old": true}\n')
+    (small_disk / "filler").write_bytes(b"x" * 150_000)
+    with pytest.raises(OSError) as err:
+        write_text_atomic(target, "y" * 100_000)
+    assert err.value.errno == errno.ENOSPC
+    assert target.read_text() == '{"old": true}\n'
+    assert sorted(p.name for p in small_disk.iterdir()) == ["bench.json", "filler"]
+    write_text_atomic(target, '{"new": true}\n')  # room enough: replaced
+    assert target.read_text() == '{"new": true}\n'

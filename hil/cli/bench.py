@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 from hil.analysis.bench import measure
@@ -52,7 +51,9 @@ def cmd_main(args: argparse.Namespace) -> int:
             print(f"#   {label:<40} {us:7.2f}")
     if args.json is not None:
         try:
-            Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+            from hil.files import write_text_atomic
+
+            write_text_atomic(args.json, json.dumps(res, indent=2) + "\n")  # a failed write keeps the old file
         except OSError as err:
             raise ConfigError(f"--json {args.json}: cannot write the file ({err.strerror or err})") from err
     return 0

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from hil.files import out_dir
+from hil.files import out_dir, write_text_atomic
 from hil.run.faults import Fault, FaultSchedule
 from hil.run.outputs import write_events
 from hil.wire import e2e
@@ -511,7 +511,7 @@ def run_matrix(out: Path, *, controller: str = "smc-lpd", scenario_name: str = "
         "cases": rows,
         "all_pass": all(r["pass"] for r in rows),
     }
-    (out / "faults.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_text_atomic(out / "faults.json", json.dumps(result, indent=2) + "\n")
     return result
 
 

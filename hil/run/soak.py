@@ -25,6 +25,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from hil.files import write_text_atomic
 from hil.nodes.base import SOAK_IDS
 from hil.run.sequence import SequenceChecker
 
@@ -84,7 +85,7 @@ def run_soak(duration: float, out: Path, controller: str = "smc-lpd", scenario_n
     }
 
     report["events"] = write_events(out, info.get("nodes", {}))  # DIR/events.jsonl: timeouts, safe states ...
-    (out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+    write_text_atomic(out / "soak.json", json.dumps(report, indent=2) + "\n")
     return report
 
 
