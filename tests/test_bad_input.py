@@ -110,6 +110,8 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["run", "--bus", "python-can", "-i", "socketcan", "-c", "nosuchcan9", "--connect-timeout", "0"],
          "cannot open the CAN bus"),
         (["record", "--bus", "local", "-c", "10.0.0.1:5000"], "the command line has no way to expose it"),
+        (["run", "-i", "hil-local", "-c", "127.0.0.1:abc"], "127.0.0.1:abc"),  # it was retried for 10 s
+        (["bus", "--latency", "--port", "-5"], "drop --port"),
     ],
 )
 def test_bad_options(argv: list[str], expected: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -277,6 +279,7 @@ def test_bench_json_is_checked_before_measuring(tmp_path: Path, json_path: str, 
         (["--valves", "100000000"], "beyond the largest campaign"),  # before: a MemoryError traceback
         (["--duration", "1e4"], "per valve is beyond 600 s"),
         (["--chunk", "1000"], "must be a multiple of 256"),
+        (["--controllers", "pwm,smc,pwm"], "pwm given more than once"),  # it ran pwm twice
     ],
 )
 def test_bad_campaign_options(tmp_path: Path, extra: list[str], expected: str) -> None:

@@ -35,6 +35,9 @@ def cmd_bus(args: argparse.Namespace) -> int:
     from hil.bus.broker import Broker
 
     if args.latency:
+        if args.port:
+            raise ConfigError(f"--port {args.port} with --latency: the measurement runs a broker of its own on a "
+                              "port the OS chooses; drop --port")
         print(json.dumps(measure_latency(), indent=2))
         return 0
     if not 0 <= args.port < 65536:

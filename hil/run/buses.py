@@ -90,6 +90,8 @@ def resolve_bus(
             "python-can's virtual interface works inside one process only; "
             "use --lockstep for a virtual-bus run"
         )
+    if interface == localbus.INTERFACE and channel is not None:
+        localbus.parse_channel(channel)  # as for --bus local: a malformed channel is refused now, not retried
     return BusSpec("python-can", _kw(interface, channel, bitrate))
 
 
