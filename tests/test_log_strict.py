@@ -251,6 +251,22 @@ def test_a_truncated_last_line_is_reported_and_the_rest_read(tmp_path: Path) -> 
     assert len(load_log(complete, CODEC).frames) == 101 and not load_log(complete, CODEC).problems
 
 
+def test_check_log_calls_foreign_ids_and_error_frames_problems_as_hil_run_does(tmp_path: Path) -> None:
+    """Not faults of the file (Log.problems leaves them out), but not a clean bus: the verdict says problems
+    (it said ok, while `hil run` called the same frames degraded)."""
+    lines = synthetic_lines(100)
+    clean = _hil("check-log", str(_write(tmp_path / "clean.log", lines)))
+    assert json.loads(clean.stdout)["problems"] == [], clean.stdout[-2000:]
+    t = lines[-1].split(")")[0] + ")"
+    extra = [f"{t} vcan0 7FF#00\n", f"{t} vcan0 12345678#00\n", f"{t} vcan0 20000004#0000000000000000\n"]
+    res = _hil("check-log", str(_write(tmp_path / "foreign.log", [*lines, *extra])))
+    assert res.returncode == 1, res.stderr
+    out = json.loads(res.stdout)
+    assert out["verdict"] == "problems"
+    assert {p["kind"]: p["count"] for p in out["problems"]} == {"unknown_ids": 2, "error_frames": 1}
+    assert "0x7ff" in res.stderr and "error frame" in res.stderr
+
+
 # --- bounded input ---------------------------------------------------------------------------------
 
 

@@ -88,6 +88,17 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         # e.g. a CAN FD log read with the classic DBC: its problems (listed) say why nothing decodes
         out["tracking"] = None
         problems.append(Problem("tracking", None, f"tracking not judged: {err}", 0))
+    # bus facts, not faults of the log file (Log.problems), but not a clean bus either: `hil run` calls a run
+    # with them degraded, and so does this verdict
+    if log.unknown_ids:
+        problems.append(Problem("unknown_ids", None, f"frames of {len(log.unknown_ids)} ID(s) the DBC does not "
+                                f"define: {', '.join(hex(i) for i in log.unknown_ids[:10])}"
+                                + (" ..." if len(log.unknown_ids) > 10 else "") + " (another sender on the bus?)",
+                                len(log.unknown_ids)))
+    if len(log.error_frames):
+        first = log.error_frames[0]
+        problems.append(Problem("error_frames", None, f"{len(log.error_frames)} error frame(s) on the bus, the "
+                                f"first at t={first.t:.6f} s", len(log.error_frames)))
     for what in ("duplicated", "reordered"):
         if acc[what]:  # frames the alive counters show twice or out of order: a second sender, or a bad log
             problems.append(Problem(what, None, f"{acc[what]} frame(s) {what} by the alive counters (a second "
