@@ -218,3 +218,50 @@ def test_receive_own_messages_echoes_in_bus_order() -> None:
             other = b.recv(2.0)
             assert other is not None and other.arbitration_id == 0x20 and other.is_rx  # others: a normal frame
             assert b.recv(0.2) is None  # and b, without the option, never hears itself
+
+
+def test_a_broker_out_of_descriptors_does_not_spin_and_recovers(tmp_path) -> None:
+    """With its descriptors used up, a failed accept left the listener readable and the relay spun a whole core
+    (201 CPU ticks in 2 s). It now leaves the listener alone for a moment, and serves again once they are free."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root), "HIL_NO_FIFO": "1"}  # a spinning FIFO thread would hog a CPU
+    proc = subprocess.Popen(["bash", "-c", f"ulimit -n 40; exec {sys.executable} -m hil.cli bus --port 0"],
+                            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    socks: list[socket.socket] = []
+    try:
+        assert proc.stdout is not None
+        channel = proc.stdout.readline().strip()
+        host, port = channel.rsplit(":", 1)
+        for _ in range(60):  # more than the 40 descriptors: the rest wait in the backlog
+            socks.append(socket.create_connection((host, int(port)), timeout=2.0))
+        time.sleep(0.5)
+
+        def cpu_s() -> float:
+            fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+        c0, t0 = cpu_s(), time.monotonic()
+        time.sleep(1.5)
+        share = (cpu_s() - c0) / (time.monotonic() - t0)
+        assert share < 0.3, f"the broker used {share:.0%} of a CPU while out of descriptors"
+        for s in socks:
+            s.close()
+        socks.clear()
+        time.sleep(0.5)  # the closed clients are noticed and their descriptors freed
+        with LocalBus(channel) as a, LocalBus(channel) as b:
+            deadline = time.monotonic() + 5.0
+            got = None
+            while got is None and time.monotonic() < deadline:
+                a.send(_msg(0x321, b"\x07"))
+                got = b.recv(0.2)
+            assert got is not None and got.arbitration_id == 0x321  # it serves again
+    finally:
+        for s in socks:
+            s.close()
+        proc.terminate()
+        proc.wait(10)

@@ -40,6 +40,10 @@ CLIENT_SNDBUF = 1 << 16
 
 HOUSEKEEPING_S = 0.01  # timers (stalls, incomplete records, accounting) are looked at this often
 
+ACCEPT_BACKOFF_S = 0.1
+"""After an accept that failed (out of file descriptors, say), the listener is not watched for this long: it stays
+readable while the connection waits in the backlog, and watching it would spin the relay at full speed."""
+
 _REFUSING_MAX = 64  # refused connections kept open for a moment so their notice arrives intact
 
 _REFUSING_S = 1.0
@@ -82,7 +86,7 @@ class Broker:
 
     :attr:`stats`: counters ``clients_total``, ``clients_refused``, ``clients_dropped_stalled``, ``frames_in``,
     ``frames_out``, ``frames_dropped``, ``bad_records``, ``throttled`` (times a client was paused for its
-    rate); ``floods``, a list of ``{"client", "at", "t_s", "frames_per_s", "seconds", "frames"}`` (one per
+    rate), ``accept_errors`` (accepts that failed, e.g. out of descriptors); ``floods``, a list of ``{"client", "at", "t_s", "frames_per_s", "seconds", "frames"}`` (one per
     episode: wall-clock start, seconds since the broker started, the rate the broker took from it over the
     episode (the limit caps it), how long, frames); ``clients``, per peer ``{"frames_in", "frames_out",
     "frames_dropped", "connected_at", "closed"}`` (open ones and the last 64 gone, ``closed`` None or why);
@@ -128,6 +132,7 @@ class Broker:
         self._clients: dict[socket.socket, _Client] = {}
         self._refusing: dict[socket.socket, float] = {}
         self._paused: set[_Client] = set()
+        self._accept_again: float | None = None  # the listener is unwatched until then (ACCEPT_BACKOFF_S)
         self._next_housekeeping = 0.0
         self._stopping = threading.Event()
         self._closed = False
@@ -141,6 +146,7 @@ class Broker:
             "frames_dropped": 0,
             "bad_records": 0,
             "throttled": 0,
+            "accept_errors": 0,
             "floods": [],
             "clients": {},
             "limits": {"max_clients": max_clients, "max_rate_fps": max_rate, "stall_timeout_s": stall_timeout,
@@ -206,6 +212,8 @@ class Broker:
                 if self._paused:  # wake up when a paused sender may be read again
                     timeout = min(timeout, max(0.0, min(c.paused_until or 0.0 for c in self._paused)
                                                - time.monotonic()))
+                if self._accept_again is not None:  # ... or when the listener is to be watched again
+                    timeout = min(timeout, max(0.0, self._accept_again - time.monotonic()))
                 for key, events in self._sel.select(timeout=timeout):
                     data = key.data
                     if data is None:
@@ -224,6 +232,9 @@ class Broker:
                         if events & selectors.EVENT_WRITE and client.sock in self._clients:
                             self._flush(client)
                 now = time.monotonic()
+                if self._accept_again is not None and now >= self._accept_again:
+                    self._accept_again = None
+                    self._sel.register(self._listener, selectors.EVENT_READ, None)
                 if now >= self._next_housekeeping or self._paused:
                     self._next_housekeeping = now + HOUSEKEEPING_S
                     self._housekeeping()
@@ -300,7 +311,10 @@ class Broker:
                 sock, peer = self._listener.accept()
             except (BlockingIOError, InterruptedError):
                 return
-            except OSError:  # out of descriptors, say: try again on the next wake-up
+            except OSError:  # out of descriptors, say: the connection waits in the backlog; try again shortly
+                self.stats["accept_errors"] += 1
+                self._sel.unregister(self._listener)
+                self._accept_again = time.monotonic() + ACCEPT_BACKOFF_S
                 return
             if len(self._clients) >= self.max_clients:
                 self._refuse(sock)
