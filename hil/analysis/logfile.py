@@ -70,8 +70,8 @@ class Frame(NamedTuple):
 class Problem:
     """Something wrong with a log: ``kind`` is one of ``malformed``, ``truncated``, ``out_of_order``,
     ``channels``, ``fd``, ``undecodable``, ``crc`` (and in `hil check-log`'s verdict also ``unknown_ids``,
-    ``error_frames``, ``lost``, ``gap``, ``duplicated``, ``reordered``, ``tracking``); ``line`` the (first) line concerned; ``count`` how many
-    lines or frames it stands for."""
+    ``error_frames``, ``lost``, ``gap``, ``duplicated``, ``reordered``, ``tracking``); ``line`` the (first) line
+    concerned; ``count`` how many lines or frames it stands for."""
 
     kind: str
     line: int | None
