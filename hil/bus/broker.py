@@ -87,7 +87,8 @@ class Broker:
     :attr:`stats`: counters ``clients_total``, ``clients_refused``, ``clients_dropped_stalled``, ``frames_in``,
     ``frames_out``, ``frames_dropped``, ``bad_records``, ``throttled`` (times a client was paused for its
     rate), ``accept_errors`` (accepts that failed, e.g. out of descriptors); ``floods``, a list of
-    ``{"client", "at", "t_s", "frames_per_s", "seconds", "frames"}`` (one per episode: wall-clock start, seconds since the broker started, the rate the broker took from it over the
+    ``{"client", "at", "t_s", "frames_per_s", "seconds", "frames"}`` (one per episode: wall-clock start,
+    seconds since the broker started, the rate the broker took from it over the
     episode (the limit caps it), how long, frames); ``clients``, per peer ``{"frames_in", "frames_out",
     "frames_dropped", "connected_at", "closed"}`` (open ones and the last 64 gone, ``closed`` None or why);
     ``limits``.
