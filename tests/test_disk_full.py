@@ -61,7 +61,8 @@ def _whole_lines(path: Path) -> int:
 
 
 def _only_error(stderr: str) -> str:
-    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    # besides the line a recorder prints when it is on the bus ("recording ... -> FILE; Ctrl-C to stop")
+    lines = [ln for ln in stderr.splitlines() if ln.strip() and not ln.startswith("recording ")]
     assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in stderr, stderr[-3000:]
     return lines[0]
 

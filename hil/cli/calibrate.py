@@ -106,7 +106,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                              max_hold_s=args.hold, ramp_s=args.ramp, data_timeout_s=args.timeout,
                              master_timeout_s=args.master_timeout, progress=say)
         say(f"{args.channels} channel(s), currents {', '.join(f'{c:g}' for c in node.currents_mA)} mA; on "
-            f"{spec.describe()}; acting as the ECU (no other ECU may run); Ctrl-C aborts (nothing is written)")
+            f"{spec.text()}; acting as the ECU (no other ECU may run); Ctrl-C aborts (nothing is written)")
         loop = PeriodicLoop(node.period, name="calibrate")
 
         def on_start(start_ns: int) -> None:  # the node's time 0 is the loop's first deadline, in wall time

@@ -134,7 +134,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             what = f"ecu: {controllers[0]}, {args.channels} channel(s), table: {node.table_source}"
         node.hand_over = node.peer_waits_for()  # real time: the relay passes those frames on at once
         loop = PeriodicLoop(period, name=role)
-        print(f"{what}; on {spec.describe()}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        print(f"{what}; on {spec.text()}; Ctrl-C to stop", file=sys.stderr, flush=True)
         fbus = bus if isinstance(bus, FaultBus) else None
 
         from hil.bus.local import dead_reason
@@ -224,7 +224,7 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                 assert duration is not None
                 node = PlantNode(nbus, codec, sc, start_tick=0)
                 print(f"rig (lockstep): scenario {sc.name!r}, {duration:g} s simulated; waits for `hil ecu "
-                      f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
+                      f"--lockstep` on {spec.text()}", file=sys.stderr, flush=True)
                 plant_lockstep(link, lambda k, t: node.step(t), sched.ticks(sc.node_time(duration)), sched.every,
                                wait_recorder=args.wait_recorder)
                 count = {"ticks": node.ticks}
@@ -237,7 +237,7 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                                zero_window_s=args.zero_window, monitor=not args.no_monitors,
                                diagnostics=not args.no_diagnostics)
                 print(f"ecu (lockstep): {controller}, {args.channels} channel(s); waits for `hil plant "
-                      f"--lockstep` on {spec.describe()}", file=sys.stderr, flush=True)
+                      f"--lockstep` on {spec.text()}", file=sys.stderr, flush=True)
                 count = {"steps": ecu_lockstep(link, lambda j, t: node.step(t), sched.every)}
         except can.CanError as err:
             raise BusError(f"lockstep: the bus failed: {err}") from err

@@ -57,7 +57,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
         writer, keep = _open_log(out)
         rec = RecorderNode(bus, writer)
-        print(f"recording {spec.describe()} -> {out}; "
+        print(f"recording {spec.text()} -> {out}; "
               + ("Ctrl-C to stop" if duration is None else f"for {duration:g} s (Ctrl-C stops it sooner)"),
               file=sys.stderr, flush=True)
         failure: HilError | None = None
@@ -118,7 +118,7 @@ def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
 
         link = Link(bus, sched.tick, timeout=args.sync_timeout, every=sched.every,
                     fingerprint=dbc_fingerprint(args.dbc), role="recorder")
-        print(f"recording a lockstep run on {spec.describe()} -> {out}; start the rig and the ECU now",
+        print(f"recording a lockstep run on {spec.text()} -> {out}; start the rig and the ECU now",
               file=sys.stderr, flush=True)
         write_error: OSError | None = None
         try:

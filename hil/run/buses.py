@@ -32,6 +32,15 @@ class BusSpec:
     def describe(self) -> dict[str, Any]:
         return {"kind": self.kind, **{k: v for k, v in self.kwargs.items() if k != "preserve_timestamps"}}
 
+    def text(self) -> str:
+        """The bus in a few words, for messages: ``local bus 127.0.0.1:29536``, ``socketcan vcan0``, ..."""
+        kw = self.kwargs
+        if self.kind == "local":
+            return f"local bus {kw.get('channel', '(its own broker)')}"
+        extra = "".join(f", {k} {v}" for k, v in kw.items() if k not in ("interface", "channel",
+                                                                         "preserve_timestamps"))
+        return f"{kw.get('interface', 'python-can default interface')} {kw.get('channel', '')}".rstrip() + extra
+
 
 def resolve_bus(
     mode: str = "auto",
