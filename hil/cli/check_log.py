@@ -90,11 +90,14 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         problems.append(Problem("tracking", None, f"tracking not judged: {err}", 0))
     # bus facts, not faults of the log file (Log.problems), but not a clean bus either: `hil run` calls a run
     # with them degraded, and so does this verdict
-    if log.unknown_ids:
-        problems.append(Problem("unknown_ids", None, f"frames of {len(log.unknown_ids)} ID(s) the DBC does not "
-                                f"define: {', '.join(hex(i) for i in log.unknown_ids[:10])}"
-                                + (" ..." if len(log.unknown_ids) > 10 else "") + " (another sender on the bus?)",
-                                len(log.unknown_ids)))
+    from hil.nodes.base import SOAK_IDS
+
+    foreign = [i for i in log.unknown_ids if i not in SOAK_IDS.values()]  # `hil soak`'s own sequence frames are not
+    if foreign:
+        problems.append(Problem("unknown_ids", None, f"frames of {len(foreign)} ID(s) the DBC does not "
+                                f"define: {', '.join(hex(i) for i in foreign[:10])}"
+                                + (" ..." if len(foreign) > 10 else "") + " (another sender on the bus?)",
+                                len(foreign)))
     if len(log.error_frames):
         first = log.error_frames[0]
         problems.append(Problem("error_frames", None, f"{len(log.error_frames)} error frame(s) on the bus, the "
