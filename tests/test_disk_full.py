@@ -163,3 +163,20 @@ def test_an_atomic_write_that_fills_the_disk_keeps_the_old_file(small_disk: Path
     assert sorted(p.name for p in small_disk.iterdir()) == ["bench.json", "filler"]
     write_text_atomic(target, '{"new": true}\n')  # room enough: replaced
     assert target.read_text() == '{"new": true}\n'
+
+
+def test_run_lockstep_raises_a_failed_write_unless_asked_to_report_it(small_disk: Path) -> None:
+    """`hil bench`, `hil faults` and the profilers call run_lockstep too: a full disk must not hand them a run
+    that stopped short as a result (a bench reported 31.8x from a third of the run)."""
+    import errno
+
+    from hil.run.lockstep import run_lockstep
+    from hil.scenarios import scenario
+
+    with pytest.raises(OSError) as err:
+        run_lockstep(scenario("tracking"), "smc-lpd", small_disk / "a", duration=3.0)
+    assert err.value.errno == errno.ENOSPC
+    _whole_lines(small_disk / "a" / "candump.log")
+    (small_disk / "a" / "candump.log").unlink()
+    info = run_lockstep(scenario("tracking"), "smc-lpd", small_disk / "b", duration=3.0, write_errors="report")
+    assert info["timing"]["speedup"] is None and "No space left on device" in info["problems"][0]

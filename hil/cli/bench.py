@@ -37,7 +37,14 @@ def cmd_main(args: argparse.Namespace) -> int:
     def say(what: str) -> None:
         print(f"# {what} ...", file=sys.stderr, flush=True)
 
-    res = measure(mode, say, breakdown=args.breakdown)
+    try:
+        res = measure(mode, say, breakdown=args.breakdown)
+    except OSError as err:  # the lockstep runs write their logs to a temporary folder; a full one ends them
+        import tempfile
+
+        raise ConfigError(f"a benchmark could not write its files ({err.strerror or err}) in the temporary "
+                          f"folder {tempfile.gettempdir()}: no figure is reported; free space there or set TMPDIR "
+                          "to a folder with room") from err
     mach = res["details"]["machine"]
     print(f"# hil bench ({mode}) on {mach['cpu']}, {mach['cpus']} CPUs, {mach['os']}, Python {mach['python']}")
     for k, v in res.items():

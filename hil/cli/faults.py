@@ -88,8 +88,13 @@ def cmd_faults(args: argparse.Namespace) -> int:
     if duration < 1.8:
         raise ConfigError(f"--duration {duration} is too short: the matrix injects faults up to 1.6 s; use >= 1.8")
     out = out_dir(args.out)
-    result = run_matrix(out, controller=controller, scenario_name=args.scenario,
-                        duration=duration, realtime=args.realtime)
+    try:
+        result = run_matrix(out, controller=controller, scenario_name=args.scenario,
+                            duration=duration, realtime=args.realtime)
+    except OSError as err:  # a full disk: the matrix stops at the case whose files could not be written
+        raise ConfigError(f"--out {out}: writing the fault matrix's files failed ({err.strerror or err}); the "
+                          "cases run so far are in their folders, faults.json was not written; free space or "
+                          "choose another --out") from err
     print(f"fault matrix ({result['mode']}, {controller}, {args.scenario}, {duration:g} s per case)")
     print(table(result))
     print(f"wrote {Path(args.out) / 'faults.json'}")

@@ -25,8 +25,13 @@ def run_lockstep(
     faults: Any = None,
     dbc: str | os.PathLike[str] | None = None,
     params: dict[str, float] | None = None,
+    write_errors: str = "raise",
 ) -> dict[str, Any]:
     """Plant and ECU nodes in this process on a private in-process bus, simulated time; writes the log.
+
+    A write that fails (a full disk) stops the run there and cuts the log back to whole lines. With
+    ``write_errors="raise"`` (the default) the OSError is then raised; with ``"report"`` (`hil run`, whose
+    verdict says failed) the run returns what it did, the failure in ``problems``.
 
     ``faults`` (a :class:`hil.run.faults.FaultSchedule`) is applied as in a real-time run: each node's frames
     through its :class:`~hil.run.faults.FaultBus`, sensor faults through the plant's hook, restarts by building
@@ -130,8 +135,13 @@ def run_lockstep(
         from hil.files import cut_log_back
 
         kept = cut_log_back(log)
-        problems.append(f"writing the run's files failed ({write_error.strerror or write_error}) after "
-                        f"{recorder.frames} frames: the run stopped there; "
+        if write_errors != "report":
+            for node in nodes.values():
+                if node is not None:
+                    node.bus.shutdown()
+            raise write_error
+        problems.append(f"writing the run's files failed ({write_error.strerror or write_error}) with "
+                        f"{recorder.frames} frames received: the run stopped there; "
                         + (f"{log.name} keeps {kept} whole lines" if kept is not None
                            else f"{log.name}'s last line could not be cut back and may be incomplete"))
     for role, node in nodes.items():
@@ -148,7 +158,8 @@ def run_lockstep(
         "timing": {
             "mode": "lockstep",
             "wall_s": round(wall, 3),
-            "speedup": round(sc.node_time(duration) / wall, 1) if wall > 0 else None,
+            # None for a run a failed write stopped short: it did not simulate what it was asked to
+            "speedup": round(sc.node_time(duration) / wall, 1) if wall > 0 and write_error is None else None,
             "plant": {"ticks": ticks_run["plant"], **last_p},
             "ecu": {"steps": ticks_run["ecu"], "state": ecu_safety.get("state"),
                     "faults": ecu_safety.get("faults"), **last_e},

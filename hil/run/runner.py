@@ -98,7 +98,8 @@ def _lockstep_sim(job: tuple[Scenario, str, Path, Any, float, str, RunOptions], 
         from hil.run.lockstep_procs import run_lockstep_processes
 
         return run_lockstep_processes(sc, name, run_dir, spec, table, duration, options=opts)
-    return run_lockstep(sc, name, run_dir, table, duration, faults=opts.faults, dbc=opts.dbc, params=opts.params)
+    return run_lockstep(sc, name, run_dir, table, duration, faults=opts.faults, dbc=opts.dbc, params=opts.params,
+                        write_errors="report")  # the verdict says failed, the summary goes into its reserve
 
 
 def _lockstep_job(job: tuple[Scenario, str, Path, Any, float, str, RunOptions], dbc: str | None
