@@ -259,7 +259,8 @@ def test_check_log_calls_foreign_ids_and_error_frames_problems_as_hil_run_does(t
     assert json.loads(clean.stdout)["problems"] == [], clean.stdout[-2000:]
     t = lines[-1].split(")")[0] + ")"
     extra = [f"{t} vcan0 7FF#00\n", f"{t} vcan0 12345678#00\n", f"{t} vcan0 20000004#0000000000000000\n",
-             f"{t} vcan0 7F0#0000000000000000\n"]  # the last: `hil soak`'s own sequence frame, no problem
+             f"{t} vcan0 7F0#0000000000000000\n", f"{t} vcan0 7F2#0000000000000000\n"]  # the last two: a soak and
+    # a lockstep sync frame, the project's own (a candump witness of a lockstep run has those): no problem
     res = _hil("check-log", str(_write(tmp_path / "foreign.log", [*lines, *extra])))
     assert res.returncode == 1, res.stderr
     out = json.loads(res.stdout)

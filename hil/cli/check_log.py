@@ -25,8 +25,9 @@ def cmd_check_log(args: argparse.Namespace) -> int:
 
     Exit 0 only for a clean log; 1 when it has problems (malformed or cut-short lines, time out of order,
     several channels, FD frames, undecodable frames, CRC failures, frames missing by the alive counters, gaps
-    longer than the counter can count (14 cycles): listed under ``problems``, verdict
-    ``problems``); 2 (a HilError) when it cannot be read at all.
+    longer than the counter can count (14 cycles), frames of IDs the DBC does not define (the project's own
+    soak and lockstep sync frames excepted), error frames: listed under ``problems``, verdict ``problems``);
+    2 (a HilError) when it cannot be read at all.
     """
     from hil.analysis.candump import load_log
     from hil.run.faultmatrix import frame_accounting
@@ -91,8 +92,11 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     # bus facts, not faults of the log file (Log.problems), but not a clean bus either: `hil run` calls a run
     # with them degraded, and so does this verdict
     from hil.nodes.base import SOAK_IDS
+    from hil.wire.sync import SYNC_IDS
 
-    foreign = [i for i in log.unknown_ids if i not in SOAK_IDS.values()]  # `hil soak`'s own sequence frames are not
+    # the project's own test frames are no foreign sender: `hil soak`'s sequence frames, the lockstep sync frames
+    own = {*SOAK_IDS.values(), *SYNC_IDS}
+    foreign = [i for i in log.unknown_ids if i not in own]
     if foreign:
         problems.append(Problem("unknown_ids", None, f"frames of {len(foreign)} ID(s) the DBC does not "
                                 f"define: {', '.join(hex(i) for i in foreign[:10])}"
