@@ -108,6 +108,10 @@ def out_file(path: str | os.PathLike[str], option: str) -> Path:
         raise ConfigError(f"{option} {text}: is a directory; give a file name, e.g. {option} {p / 'bench.json'}")
     if not p.parent.is_dir():
         raise ConfigError(f"{option} {text}: directory {p.parent} does not exist; create it first")
+    real = Path(os.path.realpath(p))
+    if real.is_file() and not os.access(real.parent, os.W_OK):  # the file is replaced through a temporary one
+        raise ConfigError(f"{option} {text}: directory {real.parent} is not writable (the file is written beside "
+                          "itself and renamed); choose another")
     existed = p.exists()
     try:
         with open(p, "a", encoding="utf-8"):
@@ -148,11 +152,25 @@ def cut_to_whole_lines(fd: int) -> int:
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` to a temporary file beside ``path``, then rename it over ``path``: a write that fails (a full
-    disk) leaves the old file whole and no partial new one; the OSError is the caller's to report."""
-    p = Path(path)
+    disk) leaves the old file whole and no partial new one; the OSError is the caller's to report.
+
+    A symlink is followed (the file it points to is replaced, the link kept), an existing file keeps its mode,
+    and a target that is not a regular file (``/dev/stdout``, a FIFO, a device) is written in place, never
+    replaced."""
+    p = Path(os.path.realpath(path))
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        with open(p, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        return
     tmp = p.with_name(f".{p.name}.tmp")
     try:
         tmp.write_text(text, encoding="utf-8")
+        if st is not None:
+            os.chmod(tmp, stat.S_IMODE(st.st_mode))
         os.replace(tmp, p)
     except OSError:
         tmp.unlink(missing_ok=True)

@@ -180,3 +180,28 @@ def test_run_lockstep_raises_a_failed_write_unless_asked_to_report_it(small_disk
     (small_disk / "a" / "candump.log").unlink()
     info = run_lockstep(scenario("tracking"), "smc-lpd", small_disk / "b", duration=3.0, write_errors="report")
     assert info["timing"]["speedup"] is None and "No space left on device" in info["problems"][0]
+
+
+def test_an_atomic_write_follows_links_keeps_the_mode_and_leaves_devices_be(tmp_path: Path) -> None:
+    import stat
+
+    from hil.files import write_text_atomic
+
+    real = tmp_path / "table.json"
+    real.write_text("old\n")
+    real.chmod(0o600)
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    write_text_atomic(link, "new\n")
+    assert link.is_symlink() and real.read_text() == "new\n"  # the link kept, the file it names replaced
+    assert stat.S_IMODE(real.stat().st_mode) == 0o600
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    import threading
+
+    got: list[str] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()))
+    reader.start()
+    write_text_atomic(fifo, "through\n")  # written into, not replaced by a regular file
+    reader.join(5)
+    assert got == ["through\n"] and stat.S_ISFIFO(fifo.stat().st_mode)
