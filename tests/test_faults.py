@@ -360,6 +360,19 @@ def test_run_writes_faults_and_events_and_e2e_blocks(tmp_path: Path) -> None:
     assert {"t": 0.3, "node": "plant", "what": "REPEATED", "where": "ValveCommandA", "detail": ""} in events
 
 
+@pytest.mark.parametrize(("fault", "missing"), [
+    (Fault("drop", at=0.895, message="ValveCommandA"), 1),  # the ECU's last frame of the run went out at 0.89 s
+    (Fault("drop", at=0.7, message="PlantPressures", repeat=5, every=0.1), 3),  # 0.7, 0.8 in; 0.9.. past the end
+])
+def test_a_scheduled_fault_that_never_acted_makes_the_run_degraded(tmp_path: Path, fault: Fault, missing: int) -> None:
+    """Before: `run ok` with "0 of 1 scheduled fault event(s) injected": a test of a fault that never happened."""
+    summary = run(scenario("tracking-1ch"), ["smc"], tmp_path, lockstep=True, duration=0.6,
+                  faults=FaultSchedule.of(fault))
+    block = summary["controllers"]["smc"]
+    assert block["status"] == "degraded", block["problems"]
+    assert any(f"{missing} of {fault.repeat} scheduled fault event(s) were not injected" in p for p in block["problems"])
+
+
 @pytest.mark.realtime
 def test_faults_in_a_real_time_run_with_an_ecu_restart(tmp_path: Path) -> None:
     from hil.run.buses import resolve_bus

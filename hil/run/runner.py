@@ -262,6 +262,15 @@ def run(
         status, problems, skipped = verdict.judge(entry, {**info, "problems": [*info.get("problems", []), *extra]},
                                                   duration, faults is not None and bool(faults.faults),
                                                   rates=verdict.rates_of(codec), standstill=sc.standstill())
+        if faults is not None and entry is not None and status not in ("failed", "interrupted"):
+            # a scheduled fault that found nothing to act on (after the last frame it applies to, a repetition
+            # past the end) was not tested: the run must not read as if it had been
+            injected, scheduled = entry.get("injections", {}).get("events", 0), faults.n_events
+            if injected < scheduled:
+                status = verdict.worst([status, "degraded"])
+                problems.append(f"{scheduled - injected} of {scheduled} scheduled fault event(s) were not injected "
+                                "(each needs a frame of its message, or a tick, after its `at` and before the end "
+                                "of the run): the run does not show them; see faults.jsonl for those that were")
         block = dict(entry) if entry is not None else {}
         block.update(status=status, problems=problems)
         if skipped:
