@@ -26,6 +26,7 @@ class Tracking(TypedDict):
     span_s: float
     channels: int
     samples: int
+    samples_failing_crc: int  #: wheel frames in the window left out because their E2E CRC fails
     rmse_MPa_by_channel: list[float]
     rmse_MPa: float
     reference: str

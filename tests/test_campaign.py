@@ -245,7 +245,9 @@ class _NoneDone(_AllDone):
 @pytest.mark.parametrize("lost", ["workers", "scheduler"])
 def test_a_cluster_that_lost_its_workers_or_scheduler_is_given_up_on(monkeypatch: pytest.MonkeyPatch,
                                                                       lost: str) -> None:
-    """Every worker died (the campaign waited for ever, silent) or the scheduler is gone: one ConfigError."""
+    """Every worker died (the campaign waited for ever, silent), or the scheduler cannot be asked: one ConfigError.
+    (A real client reports a lost scheduler by cancelling the futures, "scheduler-connection-lost": run_tasks says
+    that in one line too, checked by hand by killing the scheduler of a running campaign.)"""
     from hil.run import cluster
 
     class _Client:

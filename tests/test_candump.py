@@ -238,6 +238,30 @@ def test_tracking_leaves_out_frames_that_fail_their_crc(tmp_path: Path) -> None:
     assert tracking_rmse(small, "WheelPressure1", "PressureRef1") == pytest.approx(0.0, abs=1e-9)
 
 
+def test_the_scenario_window_and_its_sample_count_leave_out_frames_that_fail_their_crc(tmp_path: Path) -> None:
+    # The rig waits (RigState 0) until t=0.1, then runs; a demand frame at 0.05 whose CRC fails decodes as
+    # "run" and must not open the window early, and a corrupt PlantPressures frame in it is counted apart.
+    from hil.analysis.report import demand_tracking, scenario_window
+
+    def frame(t: float, name: str, signals: dict[str, float], bad_crc: bool = False) -> can.Message:
+        data = bytearray(CODEC.encode(name, signals, 0))
+        if bad_crc:
+            data[7] ^= 0xFF
+        return can.Message(timestamp=t, arbitration_id=CODEC.frame_id(name), is_extended_id=False, data=data)
+
+    messages = [frame(0.0, "BrakePressureDemand", {"RigState": 0}),
+                frame(0.05, "BrakePressureDemand", {"RigState": 1}, bad_crc=True)]
+    for k in range(10, 31):
+        t = k / 100
+        messages.append(frame(t, "BrakePressureDemand", {"RigState": 1, "PressureDemand1": 1.0}))
+        messages.append(frame(t, "PlantPressures", {"WheelPressure1": 1.0}, bad_crc=(k == 20)))
+    small = load_log(_write_log(tmp_path / "window.log", messages), CODEC)
+    assert scenario_window(small) == pytest.approx((0.1, 0.31))
+    tracking = demand_tracking(small, 1)
+    assert tracking is not None
+    assert (tracking["samples"], tracking["samples_failing_crc"]) == (20, 1)
+
+
 def test_assert_tracking_rmse(log: candump.Log) -> None:
     assert assert_tracking_rmse(log, "WheelPressure1", "PressureRef1", 0.05) < 0.05
     with pytest.raises(AssertionError) as info:

@@ -124,7 +124,7 @@ def assert_signal_in_band(
 ) -> None:
     """Assert every sample of ``signal`` between ``t0`` and ``t1`` lies in [lo, hi] (NaN never does)."""
     assert_time_order(log, f"{signal} in [{lo:g}, {hi:g}]")
-    t, v = log.series(signal)
+    t, v = log.series(signal, checked=True)  # a corrupt frame carries no value
     mask = _window(t, t0, t1)
     t, v = t[mask], v[mask]
     unit = log.unit(signal)
@@ -233,7 +233,7 @@ def _latency(
     direction: Literal["rising", "falling"] | None,
 ) -> _Latency:
     require_time_order(log, f"the latency {command_signal} -> {response_signal}")
-    ct, cv = log.series(command_signal)
+    ct, cv = log.series(command_signal, checked=True)
     start = -math.inf if t0 is None else t0
     before = np.nonzero(ct <= start)[0]
     after = np.nonzero(ct > start)[0]
@@ -250,7 +250,7 @@ def _latency(
     command_at = float(ct[changed[0]])
     if direction is None:
         direction = "rising" if cv[changed[0]] > baseline else "falling"
-    rt, rv = log.series(response_signal)
+    rt, rv = log.series(response_signal, checked=True)
     reached = rv >= threshold if direction == "rising" else rv <= threshold
     held = np.searchsorted(rt, command_at, side="right") - 1
     if held >= 0 and reached[held]:

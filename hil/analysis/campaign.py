@@ -245,6 +245,10 @@ def run_campaign(n: int, controllers: list[str], seed: int = 0, duration: float 
                           "with different --seed values")
     if not controllers:
         raise ConfigError("--controllers is empty; give at least one, e.g. --controllers smc-lpd")
+    twice = sorted({c for c in controllers if list(controllers).count(c) > 1})
+    if twice:  # one row per controller: a second one would share its tasks' keys and leave a row empty
+        raise ConfigError(f"--controllers {','.join(controllers)}: {', '.join(twice)} given more than once; name "
+                          "each controller once")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
         raise ConfigError(f"--seed {seed} must be a non-negative integer below 2**63")
     if not (math.isfinite(duration) and duration > 0):

@@ -8,7 +8,6 @@ from typing import Any
 
 from ecu import make_controller
 from hil.analysis.campaign import BLOCK, CHUNK, effective_jobs, run_campaign
-from hil.errors import ConfigError
 
 
 def add_subparser(subparsers: Any) -> None:
@@ -34,10 +33,6 @@ def cmd_main(args: argparse.Namespace) -> int:
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in controllers:
         make_controller(c)  # fails early with the list of known names
-    twice = sorted({c for c in controllers if controllers.count(c) > 1})
-    if twice:
-        raise ConfigError(f"--controllers {args.controllers}: {', '.join(twice)} given more than once; name each "
-                          "controller once")
     if args.scheduler is None:
         _, note = effective_jobs(args.jobs, controllers)
         if note:

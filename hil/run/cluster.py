@@ -110,9 +110,10 @@ def _as_completed_while_workers(dask_client: Any, done: Any, where: str) -> Iter
         if workers:
             last_worker = now
         elif now - last_worker > NO_WORKERS_S:
+            fix = ("its worker processes died (out of memory?)" if where.startswith("embedded")
+                   else f"start `dask worker {where}` again")
             raise ConfigError(f"the Dask cluster at {where} has had no worker for {NO_WORKERS_S:g} s while "
-                              f"tasks wait; start `dask worker {where}` again (the campaign's results so far "
-                              "are not written)")
+                              f"tasks wait; {fix} (the campaign's results so far are not written)")
 
 
 @contextlib.contextmanager
@@ -199,6 +200,8 @@ def client(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, str]]:
             raise ConfigError(f"--scheduler {scheduler}: cannot reach it ({err}); is `dask scheduler` running "
                               "there?") from err
         except TypeError as err:  # tls:// without dask's TLS settings (no ssl context to connect with)
+            if not scheduler.startswith("tls://"):
+                raise
             raise ConfigError(f"--scheduler {scheduler}: a TLS scheduler needs dask's TLS settings "
                               f"(distributed.comm.tls.* in the dask config: ca-file, client cert and key) ({err}); "
                               "set them, or use the scheduler's tcp:// address") from err
@@ -209,8 +212,10 @@ def client(scheduler: str | None, jobs: int) -> Iterator[tuple[Any, str]]:
         try:
             yield c, scheduler
         finally:
-            c.close()
-            log.setLevel(level)
+            try:
+                c.close()
+            finally:
+                log.setLevel(level)
         return
     # Its processes start with SIGINT ignored (they keep that across exec): a Ctrl-C in the terminal reaches the
     # whole process group, and the driver alone must take it, then close the cluster.
