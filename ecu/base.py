@@ -86,7 +86,8 @@ PARAM_MAX = 1.0e9  #: no gain, time or threshold of these laws is meaningful bey
 
 def _param_problem(name: str, v: float, default: float) -> str | None:
     """Why a law's parameter value cannot be used, or None. Every gain, time constant and threshold of the
-    laws here is non-negative; ``lam`` (the sliding surface's lambda, eq 24, divided by in eq 27) is positive;
+    laws here is non-negative; ``lam`` (the sliding surface's lambda, eq 24, divided by in eq 27) and ``phi``
+    (the boundary layer of the classic SMC's saturation, divided by) are positive;
     ``*_window`` parameters count ECU periods (whole numbers >= 1); only limits and thresholds (a default
     that is infinite, or ``_thr_`` / ``_limit_`` in the name) may be +inf, which turns them off."""
     if math.isnan(v):
@@ -102,10 +103,15 @@ def _param_problem(name: str, v: float, default: float) -> str | None:
     elif name in ("lam", "lambda"):
         if v <= 0:
             return "must be positive (eq 27 divides by it)"
+    elif name == "phi":
+        if v <= 0:
+            return "must be positive (the saturation S/phi divides by it)"
     elif v < 0:
         return "must not be negative"
     return None
 
+
+param_problem = _param_problem  #: the same rule for a value written at run time (hil.nodes.diag's UDS writes)
 
 _REGISTRY: dict[str, Callable[..., Controller]] = {}
 

@@ -295,6 +295,13 @@ def test_a_gain_out_of_its_range_is_one_line(param: str, capsys: pytest.CaptureF
     assert "param" in _err(capsys)
 
 
+def test_a_zero_boundary_layer_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    # the classic SMC divides by phi: with phi=0 the run died in a ZeroDivisionError, summary left "running"
+    argv = ["run", "--lockstep", "--controller", "smc", "--duration", "0.5", "--param", "phi=0"]
+    assert main([*argv, "--out", "/nonexistent-not-used"]) == 2
+    assert "phi=0 must be positive" in _err(capsys)
+
+
 @pytest.mark.parametrize("option", ["--scenario", "--table"])
 def test_scenario_and_table_files_are_read_with_a_bound(option: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--lockstep", option, "/dev/zero", "--out", "/nonexistent-not-used"]) == 2

@@ -134,6 +134,19 @@ def test_functional_requests_answer_and_suppress_nrcs(rig: LockstepRig) -> None:
     assert conn.wait_frame(timeout=0.2) is None  # NRC 0x31 to a functional request: not sent
 
 
+def test_a_gain_the_law_divides_by_cannot_be_written_zero(rig: LockstepRig) -> None:
+    """`write gain_lam 0` was accepted, and the ECU process died at its next step (eq 27 divides by lam)."""
+    rig.advance(0.5)
+    with client(rig) as c:
+        c.change_session(3)
+        with pytest.raises(NegativeResponseException) as e:
+            c.write_data_by_identifier(0x0210, {"lam": 0.0})
+        assert e.value.response.code == 0x31
+        assert all(law.params["lam"] > 0 for law in rig.ecu.ctrls)
+    rig.advance(0.5)  # and it goes on controlling
+    assert rig.ecu.state == 1
+
+
 def test_extended_session_writes_and_s3(rig: LockstepRig) -> None:
     rig.advance(0.5)
     with client(rig) as c:

@@ -370,7 +370,8 @@ def test_a_scheduled_fault_that_never_acted_makes_the_run_degraded(tmp_path: Pat
                   faults=FaultSchedule.of(fault))
     block = summary["controllers"]["smc"]
     assert block["status"] == "degraded", block["problems"]
-    assert any(f"{missing} of {fault.repeat} scheduled fault event(s) were not injected" in p for p in block["problems"])
+    text = f"{missing} of {fault.repeat} scheduled fault event(s) were not injected"
+    assert any(text in p for p in block["problems"])
 
 
 @pytest.mark.realtime

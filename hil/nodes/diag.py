@@ -211,10 +211,15 @@ class EcuDiagnostics:
         return snap
 
     def set_gain(self, name: str, value: float) -> int | None:
-        """Set parameter ``name`` of every channel's law; 0x31 (out of range) if the law has no such
-        parameter or the value is not a finite number >= 0."""
+        """Set parameter ``name`` of every channel's law; 0x31 (out of range) if the law has no such parameter or
+        the value is one ``--param`` refuses too (:func:`ecu.base.param_problem`: not finite, negative, a zero
+        the law divides by): a diagnostic write must never stop the ECU."""
+        from ecu.base import param_problem
+
         node = self.node
-        if name not in node.ctrls[0].params or not (math.isfinite(value) and value >= 0.0):
+        law = node.ctrls[0]
+        if name not in law.params or not math.isfinite(value) \
+                or param_problem(name, float(value), law.defaults[name]) is not None:
             return 0x31
         for c in node.ctrls:
             c.params[name] = float(value)
