@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 from types import ModuleType
 
@@ -291,6 +292,26 @@ def test_latency_fails(log: candump.Log) -> None:
     text = str(info.value)
     assert "latency CoilCurrentCmd1 -> CoilCurrent1: expected <= 2.000 ms, seen 4.8" in text
     assert "command changed at t=0.100" in text and "crossed 400 mA (rising) at t=0.105" in text
+
+
+@pytest.mark.parametrize("kwargs", [{"period_s": math.nan}, {"period_s": math.inf}, {"period_s": 0.0},
+                                    {"period_s": 0.010, "tol_frac": math.nan},
+                                    {"period_s": 0.010, "tol_frac": math.inf},
+                                    {"period_s": 0.010, "jitter_max_s": math.nan},
+                                    {"period_s": 0.010, "max_gap_s": math.nan}])
+def test_a_bound_that_is_no_number_is_refused_not_passed(log: candump.Log, kwargs: dict[str, float]) -> None:
+    # against NaN every comparison is false: `x > nan` passed whatever the log held (a 10x wrong period too)
+    with pytest.raises(ValueError, match="give a finite number"):
+        assert_cycle_time(log, "PlantPressures", **kwargs)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -0.001])
+def test_a_latency_bound_that_is_no_number_is_refused(log: candump.Log, bad: float) -> None:
+    with pytest.raises(ValueError, match="max_latency_s"):
+        assert_latency(log, "CoilCurrentCmd1", "CoilCurrent1", 400.0, max_latency_s=bad)
+    with pytest.raises(ValueError, match="direction"):
+        assert_latency(log, "CoilCurrentCmd1", "CoilCurrent1", 400.0, max_latency_s=0.01,
+                       direction="up")  # type: ignore[arg-type]
 
 
 def test_latency_needs_a_change_and_a_crossing(log: candump.Log) -> None:

@@ -15,6 +15,18 @@ from hil.analysis.logfile import CAN_EFF_FLAG, FLAG_ERROR, Array, Frame
 from hil.errors import LogError
 
 
+def _limit(what: str, value: float | None, *, zero: bool = False, none: bool = False) -> None:
+    """A bound an assertion is given must be a finite number > 0 (>= 0 with ``zero``; None with ``none``):
+    against NaN every comparison is false, and an assertion written ``x > bound`` would pass whatever it saw."""
+    if value is None and none:
+        return
+    ok = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool) \
+        and math.isfinite(value) and (value >= 0 if zero else value > 0)
+    if not ok:
+        raise ValueError(f"{what}={value!r}: give a finite number {'>= 0' if zero else '> 0'}"
+                         + (" (or None)" if none else ""))
+
+
 def _window(t: Array, t0: float | None, t1: float | None) -> np.ndarray[Any, np.dtype[np.bool_]]:
     mask = np.ones(t.shape, dtype=bool)
     if t0 is not None:
@@ -90,6 +102,10 @@ def assert_cycle_time(
     """Assert the mean period of ``message`` is ``period_s`` within ``tol_frac``; optionally bound the jitter
     (standard deviation of the gaps) and the longest single gap. Returns :func:`cycle_stats`.
     """
+    _limit("period_s", period_s)
+    _limit("tol_frac", tol_frac, zero=True)
+    _limit("jitter_max_s", jitter_max_s, zero=True, none=True)
+    _limit("max_gap_s", max_gap_s, none=True)
     assert_time_order(log, f"{message} cycle time")
     stats = cycle_stats(log, message, window)
     where = _span(*(window or (None, None)))
@@ -100,13 +116,13 @@ def assert_cycle_time(
         )
     failures = []
     error = (stats["mean"] - period_s) / period_s
-    if abs(error) > tol_frac:
+    if not abs(error) <= tol_frac:  # written so that a NaN mean fails
         failures.append(
             f"mean period {_ms(stats['mean'])} is {100 * error:+.2f} % off (allowed ±{100 * tol_frac:g} %)"
         )
-    if jitter_max_s is not None and stats["std"] > jitter_max_s:
+    if jitter_max_s is not None and not stats["std"] <= jitter_max_s:
         failures.append(f"jitter (std) {_ms(stats['std'])} exceeds {_ms(jitter_max_s)}")
-    if max_gap_s is not None and stats["max"] > max_gap_s:
+    if max_gap_s is not None and not stats["max"] <= max_gap_s:
         failures.append(f"longest gap {_ms(stats['max'])} exceeds {_ms(max_gap_s)}")
     if failures:
         raise AssertionError(
@@ -297,12 +313,15 @@ def assert_latency(
     direction: Literal["rising", "falling"] | None = None,
 ) -> float:
     """Assert :func:`command_to_response_latency` is at most ``max_latency_s``; returns the latency."""
+    _limit("max_latency_s", max_latency_s)
+    if direction not in (None, "rising", "falling"):
+        raise ValueError(f"direction={direction!r}: give 'rising', 'falling' or None (either)")
     try:
         lat = _latency(log, command_signal, response_signal, threshold, t0, direction)
     except LogError as err:
         raise AssertionError(f"latency {command_signal} -> {response_signal}: cannot measure: {err}") from err
     latency = lat.response_at - lat.command_at
-    if latency > max_latency_s:
+    if not latency <= max_latency_s:
         raise AssertionError(
             f"latency {command_signal} -> {response_signal}: expected <= {_ms(max_latency_s)}, "
             f"seen {_ms(latency)}.\n"
