@@ -394,6 +394,7 @@ def test_bad_crc_and_wrong_length_are_kept_apart(tmp_path: Path) -> None:
         ("this is not a frame", r":2: malformed candump -L line 'this is not a frame'"),
         ("(1.5) vcan0 10Z#00", r":2: malformed candump -L line"),
         ("(abc) vcan0 100#00", r":2: malformed candump -L line"),
+        ("(99999999999.000000) vcan0 7FF#00", r":2: .*is beyond 9000000000 s"),  # it overflowed the int64 ns
         ("(1.5) vcan0 100#ABC", r":2: data field has an odd number of hex digits"),
         ("(1.5) vcan0 100#00112233445566778899", r":2: classic CAN frame with 10 data bytes"),
     ],

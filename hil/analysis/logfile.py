@@ -20,6 +20,9 @@ from hil.errors import LogError
 CAN_EFF_FLAG = 0x80000000
 """Set on ``Frame.id`` of an extended (29-bit) frame, as SocketCAN does, so it never aliases an 11-bit ID."""
 CAN_ERR_FLAG = 0x20000000
+MAX_SECONDS = 9_000_000_000
+"""Largest timestamp accepted, in seconds since the epoch (the year 2255): the times are kept as int64
+nanoseconds, which end at 9.22e9 s. A line beyond it is malformed."""
 MAX_LINE = 256
 """Longest ``candump -L`` line accepted, in characters without the newline. The longest real line, an FD
 frame of 64 bytes with a 29-bit ID and a 64-character channel name, is about 230."""
@@ -152,6 +155,8 @@ def _diagnose(text: bytes) -> tuple[str, str]:
         return "generic", f"the timestamp {stamp[:24]!r} is not in parentheses"
     if not re.fullmatch(r"[0-9]{1,12}(\.[0-9]{1,9})?", stamp[1:-1]):
         return "generic", f"timestamp {stamp[:24]!r} is not <seconds>.<up to 9 digits>"
+    if int(stamp[1:-1].partition(".")[0]) > MAX_SECONDS:
+        return "generic", f"timestamp {stamp[:24]!r} is beyond {MAX_SECONDS} s (the year 2255)"
     if len(channel) > 64 or not re.fullmatch(r"[!-~]+", channel):
         return "generic", "the channel name is not 1..64 printable characters"
     if len(parts) == 4 and parts[3] not in ("R", "T", "r", "t"):
@@ -258,6 +263,9 @@ def read_raw(source: Path, strict: bool, want: str | None) -> RawLog:
                     refused.append((text, at))
                 continue
             sec, frac, name, ident, data, fd_flags, fd_data, remote = m.groups()
+            if len(sec) > 10 or int(sec) > MAX_SECONDS:  # beyond the int64 nanoseconds the times are kept in
+                refused.append((text, at))
+                continue
             raw_id = int(ident, 16)
             fl = 0
             if len(ident) == 8:
