@@ -199,7 +199,9 @@ def test_what_the_tester_accepts() -> None:
     for call, named in ((lambda: t.parse_did("F19X"), "'F19X'"), (lambda: t.parse_dtc("C10-2A"), "'C10-2A'"),
                         (lambda: t.parse_hex(["2 F1"]), "'2 F1'"), (lambda: t.parse_byte("100", "--mask"), "'100'"),
                         (lambda: t.parse_values(0x0210, ["nan"]), "'nan'"),
-                        (lambda: t.parse_values(0x0201, ["1"]), "takes 2 value(s)")):
+                        (lambda: t.parse_values(0x0201, ["1"]), "takes 2 value(s)"),
+                        # beyond a float32: it was an OverflowError traceback from the packing
+                        (lambda: t.parse_values(0x0201, ["1e39", "85"]), "beyond what its f4 field carries")):
         with pytest.raises(ConfigError, match=named.replace("(", r"\(").replace(")", r"\)")):
             call()
     assert t.nrc_name(0x31) == "requestOutOfRange" and t.nrc_name(0x7F) == "serviceNotSupportedInActiveSession"

@@ -73,6 +73,9 @@ class NoAnswerError(BusError):
     """No ECU answered within the tester's timeout."""
 
 
+_FLOAT_MAX = {"f4": 3.4028234663852886e38, "f8": 1.7976931348623157e308}  #: largest finite float32 / float64
+
+
 def nrc_name(nrc: int) -> str:
     """ISO 14229-1's name of an NRC, as the standard writes it: ``0x31`` -> ``requestOutOfRange``."""
     name = udsoncan.Response.Code.get_name(nrc)
@@ -177,6 +180,10 @@ def parse_values(did: int, texts: Sequence[str]) -> dict[str, float]:
             v = math.nan
         if not math.isfinite(v):
             raise ConfigError(f"value {t!r} for {f.name} of DID 0x{d.did:04X}: give a finite number"
+                              f"{' in ' + f.unit if f.unit else ''}")
+        if f.is_float and abs(v) > _FLOAT_MAX.get(f.dtype[-2:], math.inf):  # it overflowed the packing
+            raise ConfigError(f"value {t!r} for {f.name} of DID 0x{d.did:04X}: beyond what its {f.dtype[-2:]} "
+                              f"field carries (+-{_FLOAT_MAX[f.dtype[-2:]]:.3g}); give a smaller number"
                               f"{' in ' + f.unit if f.unit else ''}")
         out[f.name] = v
     return out
