@@ -120,6 +120,14 @@ def test_run_refuses_a_huge_schedule_in_one_line(tmp_path: Path) -> None:
     _one_error(res, "big.toml", f"limit of {LIMIT}")
 
 
+def test_a_scenario_file_cannot_run_for_ever(tmp_path: Path) -> None:
+    # duration_s 1e300 ran until it was killed, writing a megabyte of log a second; --duration has its limit
+    path = tmp_path / "long.toml"
+    path.write_text('duration_s = 1e300\nvalves = ["valve1"]\nmaster_MPa = [[0, 5]]\ndemand_MPa = [[0, 1]]\n')
+    res = _hil("run", "--lockstep", "--scenario", str(path), "--out", str(tmp_path / "o"))
+    _one_error(res, "long.toml", "beyond the longest run this tool takes")
+
+
 def test_events_are_generated_lazily_in_the_logged_order() -> None:
     sched = FaultSchedule.of(
         Fault("drop", at=0.3, message="PlantPressures", repeat=3, every=0.2),

@@ -16,6 +16,7 @@ from typing import Any
 
 from hil.errors import ConfigError
 from hil.files import out_dir
+from hil.run.settings import MAX_DURATION_S
 
 __all__ = [
     "MAX_CHANNELS",
@@ -159,8 +160,8 @@ def fault_schedule(args: argparse.Namespace, dbc: str | None) -> Any:
     return FaultSchedule.load(path, Codec(load_database(dbc)))
 
 
-MAX_DURATION_S = 7 * 86400.0
-"""The longest --duration any command takes: a week (a soak's log at 1 kHz grows by about 4 GB a day)."""
+# MAX_DURATION_S (hil.run.settings): the longest --duration any command takes, a week (a soak's log at 1 kHz
+# grows by about 4 GB a day)
 
 
 def positive_duration(value: float | None, default: float | None) -> float | None:

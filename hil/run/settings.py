@@ -7,6 +7,7 @@ from __future__ import annotations
 
 #: `--controller all`: the paper's four methods in its order, then this project's adaptive law (Table 2's rows)
 ALL_CONTROLLERS = ("pwm", "ol-lpd", "smc", "smc-lpd", "smc-lpd-adaptive")
+MAX_DURATION_S = 7 * 86400.0  #: the longest run this tool takes (a week), from the command line or a scenario
 START_DELAY_S = 0.3  #: from "everyone connected" to the common start instant [s]
 READY_TIMEOUT_S = 30.0  #: longest wait for a child to report ready [s]
 

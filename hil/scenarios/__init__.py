@@ -111,6 +111,11 @@ def from_mapping(data: dict[str, Any], name: str, where: str) -> Scenario:
     duration = _number(where, "duration_s", data["duration_s"])
     if duration <= 0:
         raise _fail(where, "duration_s", f"is {duration}, not positive")
+    from hil.run.settings import MAX_DURATION_S
+
+    if duration > MAX_DURATION_S:  # as --duration: 1e300 ran until it was killed, a megabyte of log a second
+        raise _fail(where, "duration_s", f"is {duration:g} s, beyond the longest run this tool takes "
+                    f"({MAX_DURATION_S:g} s, a week)")
     temperature = _number(where, "temperature_C", data.get("temperature_C", 20.0))
     if not T_MIN_C <= temperature <= T_MAX_C:
         raise _fail(where, "temperature_C", f"is {temperature}, outside the range")
