@@ -60,6 +60,9 @@ def load_table(path: str | os.PathLike[str]) -> tuple[list[CalibrationTable], st
         doc = json.loads(raw.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ConfigError(f"--table {p}: not a readable JSON table ({err}); make one with `hil calibrate`") from err
+    except RecursionError as err:  # nested far deeper than any table: it was a traceback
+        raise ConfigError(f"--table {p}: not a readable JSON table (nested too deeply); make one with "
+                          "`hil calibrate`") from err
     if not isinstance(doc, dict) or not isinstance(doc.get("channels"), list) or not doc["channels"]:
         raise ConfigError(f"--table {p}: needs a non-empty 'channels' list; make one with `hil calibrate`")
     tables: list[tuple[int, CalibrationTable]] = []

@@ -308,6 +308,13 @@ def test_scenario_and_table_files_are_read_with_a_bound(option: str, capsys: pyt
     assert "not a regular file" in _err(capsys)
 
 
+def test_a_table_nested_too_deeply_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)  # under the 1 MiB bound: it was a RecursionError traceback
+    assert main(["run", "--lockstep", "--table", str(deep), "--out", str(tmp_path / "o")]) == 2
+    assert "nested too deeply" in _err(capsys)
+
+
 def test_version_is_answered(capsys: pytest.CaptureFixture[str]) -> None:
     from importlib.metadata import version
 
