@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 import uuid
 from pathlib import Path
 
@@ -226,3 +228,28 @@ def test_standalone_plant_and_ecu_on_a_local_bus(tmp_path: Path) -> None:
     assert stats["ticks"] >= 1000 and stats["fifo"] is False and stats["node"]["rx_used"] > 100
     ids = [msg.arbitration_id for msg in can.CanutilsLogReader(str(tmp_path / "r.log"))]
     assert ids.count(0x100) > 900 and ids.count(0x200) > 100
+
+
+def test_an_interrupted_lockstep_run_says_what_its_log_kept(tmp_path: Path) -> None:
+    """As the real-time run above: summary.json names the log and its frames (it said neither in lockstep), and
+    the nodes' buses are closed on the way out (python-can warned of two unclosed ones)."""
+    out = tmp_path / "ls"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--lockstep", "--duration", "100", "--out",
+                             str(out), "--no-progress"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    log = out / "candump.log"
+    try:
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 250_000):
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "not properly shut down" not in err, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert summary["log"] == str(log) and summary["frames_in_log"] == len(log.read_text().splitlines()) > 1000

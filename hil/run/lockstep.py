@@ -124,6 +124,11 @@ def run_lockstep(
                      after=lambda k, t: recorder.drain())
         except OSError as err:  # the log or faults.jsonl could not be written (a full disk): the run stops here
             write_error = err
+        except BaseException:  # an interrupt: the nodes' buses are closed as at a normal end
+            for node in nodes.values():
+                if node is not None:
+                    node.bus.shutdown()
+            raise
         finally:
             for close in (writer.stop, inj.close):  # after a failed write, stop fails again and still closes
                 try:

@@ -323,6 +323,7 @@ def run(
             summary["controllers"] = {j[1]: summary["controllers"][j[1]] for j in jobs}
         elif lockstep:
             for j in jobs:
+                current[0] = j[2]  # an interrupt says what this controller's log kept, as in real time
                 sim0 = time.perf_counter()
                 info = _lockstep_sim(j, spec)
                 sim_wall += time.perf_counter() - sim0
