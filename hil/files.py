@@ -98,14 +98,15 @@ def out_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
     return out
 
 
-def out_file(path: str | os.PathLike[str], option: str) -> Path:
-    """A file a command will write at its end (``hil bench --json``), checked now: one-line ConfigError."""
+def out_file(path: str | os.PathLike[str], option: str, example: str = "bench.json") -> Path:
+    """A file a command will write at its end (``hil bench --json``), checked now: one-line ConfigError;
+    ``example`` is the file name its messages suggest."""
     text = os.fspath(path)
     if not text.strip():
-        raise ConfigError(f"{option} '{text}' is empty; give a file name, e.g. {option} bench.json")
+        raise ConfigError(f"{option} '{text}' is empty; give a file name, e.g. {option} {example}")
     p = Path(text)
     if p.is_dir():
-        raise ConfigError(f"{option} {text}: is a directory; give a file name, e.g. {option} {p / 'bench.json'}")
+        raise ConfigError(f"{option} {text}: is a directory; give a file name, e.g. {option} {p / example}")
     if not p.parent.is_dir():
         raise ConfigError(f"{option} {text}: directory {p.parent} does not exist; create it first")
     real = Path(os.path.realpath(p))

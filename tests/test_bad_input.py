@@ -112,6 +112,9 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["record", "--bus", "local", "-c", "10.0.0.1:5000"], "the command line has no way to expose it"),
         (["run", "-i", "hil-local", "-c", "127.0.0.1:abc"], "127.0.0.1:abc"),  # it was retried for 10 s
         (["bus", "--latency", "--port", "-5"], "drop --port"),
+        (["faults", "--seeds", "3"], "--seeds is for --false-alarms"),  # it was ignored
+        (["faults", "--false-alarms", "--controllers", ","], "names no law"),  # it ran with no law at all
+        (["paper", ""], "unknown experiment(s) ''"),
     ],
 )
 def test_bad_options(argv: list[str], expected: str, capsys: pytest.CaptureFixture[str]) -> None:

@@ -389,7 +389,8 @@ def run_experiments(names: list[str], out: Path | str, progress: bool = True) ->
     known = {**EXPERIMENTS, **EXTRA_EXPERIMENTS}
     unknown = [n for n in names if n not in known]
     if unknown:
-        raise ConfigError(f"unknown experiment(s) {', '.join(unknown)}; known: {', '.join(known)}")
+        named = ", ".join(repr(u) for u in unknown)
+        raise ConfigError(f"unknown experiment(s) {named}; known: {', '.join(known)}")
     from hil.files import out_dir
 
     out = out_dir(out)

@@ -34,7 +34,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     fmt = format_for(args.format, args.out)
     out = args.out if args.out is not None else str(Path(args.log).with_suffix(FORMATS[fmt]))
-    out_file(out, "--out")  # before any work: an unwritable --out is one line
+    out_file(out, "--out", f"run{FORMATS[fmt]}")  # before any work: an unwritable --out is one line
     dbc = dbc_path(args)
     t0 = time.perf_counter()
     result = export_log(args.log, out, fmt, dbc, channel=args.channel)

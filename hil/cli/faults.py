@@ -9,6 +9,8 @@ from typing import Any
 from hil.errors import ConfigError
 from hil.run.faultmatrix import run_matrix, table
 
+_FALSE_ALARM_LAWS = "smc-lpd,smc-lpd-adaptive,ol-lpd,smc,pwm"  #: --false-alarms: the laws of the scenario sweep
+
 
 def add_subparser(sub: Any) -> None:
     """``hil faults``; found by :data:`hil.cli.COMMANDS`."""
@@ -24,11 +26,13 @@ def add_subparser(sub: Any) -> None:
                         "every built-in scenario x --seeds x both DBCs x --controllers, and --valves valves drawn "
                         "from the campaign's tolerances and temperatures (tracking, three per run); writes "
                         "DIR/false_alarms.json")
-    p.add_argument("--seeds", type=int, default=8, metavar="N", help="with --false-alarms: seeds 0..N-1 (default 8)")
-    p.add_argument("--valves", type=int, default=999, metavar="N",
+    p.add_argument("--seeds", type=int, default=None, metavar="N",
+                   help="with --false-alarms: seeds 0..N-1 (default 8)")
+    p.add_argument("--valves", type=int, default=None, metavar="N",
                    help="with --false-alarms: drawn valves (default 999; 0: none)")
-    p.add_argument("--controllers", default="smc-lpd,smc-lpd-adaptive,ol-lpd,smc,pwm",
-                   help="with --false-alarms: comma-separated laws for the scenario sweep")
+    p.add_argument("--controllers", default=None,
+                   help="with --false-alarms: comma-separated laws for the scenario sweep "
+                        f"(default {_FALSE_ALARM_LAWS})")
     p.add_argument("--jobs", type=int, default=None, help="with --false-alarms: worker processes (default: CPUs)")
     p.set_defaults(func=cmd_faults)
 
@@ -41,7 +45,12 @@ def cmd_false_alarms(args: argparse.Namespace) -> int:
     from hil.cli.common import out_dir, pick_controllers
     from hil.scenarios import builtin_names
 
-    laws = [pick_controllers(c.strip(), allow_all=False)[0] for c in args.controllers.split(",") if c.strip()]
+    args.seeds = 8 if args.seeds is None else args.seeds
+    args.valves = 999 if args.valves is None else args.valves
+    text = _FALSE_ALARM_LAWS if args.controllers is None else args.controllers
+    laws = [pick_controllers(c.strip(), allow_all=False)[0] for c in text.split(",") if c.strip()]
+    if not laws:
+        raise ConfigError(f"--controllers {text!r} names no law; give at least one, e.g. --controllers smc-lpd")
     if not 0 <= args.seeds <= 1000 or not 0 <= args.valves <= 100_000:
         raise ConfigError("--seeds 0..1000 and --valves 0..100000")
     if args.jobs is not None and not 1 <= args.jobs <= 64:
@@ -78,6 +87,11 @@ def cmd_false_alarms(args: argparse.Namespace) -> int:
 def cmd_faults(args: argparse.Namespace) -> int:
     if args.false_alarms:
         return cmd_false_alarms(args)
+    given = [f"--{k}" for k in ("seeds", "valves", "controllers", "jobs") if getattr(args, k) is not None]
+    if given:  # they were ignored: the matrix runs one --controller
+        one = len(given) == 1
+        raise ConfigError(f"{', '.join(given)} {'is' if one else 'are'} for --false-alarms; add --false-alarms, "
+                          f"or drop {'it' if one else 'them'} (the fault matrix takes --controller)")
     from hil.cli.common import out_dir, pick_controllers, positive_duration
     from hil.scenarios import scenario
 
