@@ -26,6 +26,9 @@ __all__ = ["load_table", "save_table", "table_entry"]
 MPA = 1.0e6
 
 
+#: the keys of a channel's entry: table_entry's, and what `hil calibrate` adds (hil.run.calibrate.write_table)
+_ENTRY_KEYS = frozenset({"channel", "slope_mA_per_MPa", "offset_mA", "points", "residual_MPa", "excluded", "settled"})
+
 def table_entry(channel: int, table: CalibrationTable, residual_MPa: float) -> dict[str, Any]:
     """One channel's entry of a table file."""
     return {"channel": channel, "slope_mA_per_MPa": table.slope * 1e3 * MPA, "offset_mA": table.offset * 1e3,
@@ -70,6 +73,14 @@ def load_table(path: str | os.PathLike[str]) -> tuple[list[CalibrationTable], st
         where = f"--table {p}: channels[{j}]"
         if not isinstance(entry, dict):
             raise ConfigError(f"{where} is not an object")
+        unknown = sorted(set(entry) - _ENTRY_KEYS)
+        if unknown:  # a typo ('slop') left the value it meant unread
+            import difflib
+
+            close = difflib.get_close_matches(unknown[0], sorted(_ENTRY_KEYS), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise ConfigError(f"{where}: unknown key '{unknown[0]}'{hint}; the keys are "
+                              f"{', '.join(sorted(_ENTRY_KEYS))}")
         ch = entry.get("channel", j + 1)
         if isinstance(ch, bool) or not isinstance(ch, int) or not 1 <= ch <= 4:
             raise ConfigError(f"{where}: 'channel' is {ch!r}, not 1..4")
@@ -91,5 +102,7 @@ def load_table(path: str | os.PathLike[str]) -> tuple[list[CalibrationTable], st
     if sorted(chans) != list(range(1, len(chans) + 1)):
         raise ConfigError(f"--table {p}: channels {chans}; give channels 1..N once each")
     t = doc.get("temperature_C")
+    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
+        raise ConfigError(f"--table {p}: 'temperature_C' is {t!r}, not a finite number (or leave it out)")
     desc = f"{len(tables)} channel(s)" + (f", calibrated at {t:g} degC" if isinstance(t, (int, float)) else "")
     return [tb for _, tb in sorted(tables, key=lambda x: x[0])], desc

@@ -115,6 +115,7 @@ def test_bad_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, 
         (["faults", "--seeds", "3"], "--seeds is for --false-alarms"),  # it was ignored
         (["faults", "--false-alarms", "--controllers", ","], "names no law"),  # it ran with no law at all
         (["paper", ""], "unknown experiment(s) ''"),
+        (["soak", "--duration", "0.01"], "a soak needs at least 0.1 s"),  # it ran and passed
     ],
 )
 def test_bad_options(argv: list[str], expected: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -316,6 +317,20 @@ def test_a_table_nested_too_deeply_is_one_line(tmp_path: Path, capsys: pytest.Ca
     deep.write_text("[" * 100_000 + "]" * 100_000)  # under the 1 MiB bound: it was a RecursionError traceback
     assert main(["run", "--lockstep", "--table", str(deep), "--out", str(tmp_path / "o")]) == 2
     assert "nested too deeply" in _err(capsys)
+
+
+@pytest.mark.parametrize(("text", "expected"), [
+    ('{"channels": [{"channel": 1, "slop": 43.5, "offset_mA": 85.8}]}', "unknown key 'slop'; the keys are"),
+    ('{"temperature_C": "hot", "channels": [{"channel": 1, "slope_mA_per_MPa": 43.5, "offset_mA": 85.8}]}',
+     "'temperature_C' is 'hot'"),
+])
+def test_a_table_with_a_typo_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
+                                        expected: str) -> None:
+    # both were read silently: the typo's value left unread (then a missing-slope error at best)
+    table = tmp_path / "t.json"
+    table.write_text(text)
+    assert main(["run", "--lockstep", "--table", str(table), "--out", str(tmp_path / "o")]) == 2
+    assert expected in _err(capsys)
 
 
 def test_version_is_answered(capsys: pytest.CaptureFixture[str]) -> None:

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from hil.errors import ConfigError
 from hil.run.soak import run_soak
 
 
@@ -22,11 +23,14 @@ def add_subparser(sub: Any) -> None:
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from hil.cli.common import pick_controllers, positive_duration
+    from hil.cli.common import MIN_RUN_S, pick_controllers, positive_duration
     from hil.scenarios import scenario
 
     duration = positive_duration(args.duration, 600.0)
     assert duration is not None
+    if duration < MIN_RUN_S:  # 0.01 s ran and "passed" a soak that saw nothing
+        raise ConfigError(f"--duration {duration:g}: a soak needs at least {MIN_RUN_S:g} s (the ECU has to see "
+                          "valid pressures and demand before it controls), e.g. --duration 600")
     from hil.files import out_dir
 
     controller = pick_controllers(args.controller, allow_all=False)[0]
