@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -29,6 +32,22 @@ def reap(proc: subprocess.Popen[str]) -> None:
     if proc.poll() is None:
         proc.kill()
         proc.wait()
+
+
+def interrupt_when(proc: subprocess.Popen[str], ready: Callable[[], bool], sig: int = signal.SIGINT,
+                   settle_s: float = 0.0, wait_s: float = 40.0) -> str:
+    """Wait (at most ``wait_s``) until ``ready()``, then ``settle_s`` more, send ``sig`` and return the process's
+    stderr once it has exited; the process is killed and reaped whatever happens."""
+    try:
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and not ready():
+            time.sleep(0.05)
+        time.sleep(settle_s)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        return err
+    finally:
+        reap(proc)
 
 
 def marked_pids(marker: str) -> list[int]:

@@ -10,10 +10,9 @@ import pytest
 from hil.run.rt import PeriodicLoop
 
 
-def test_the_loop_counts_its_deadlines_from_after_its_own_set_up(monkeypatch: pytest.MonkeyPatch) -> None:
-    # The loop collects and freezes the garbage before it starts; in a node process that took 10-15 ms, and
-    # counted from before it the plant began every run 10-15 deadlines behind. A collection made slow on
-    # purpose (30 ms, three periods) must cost no deadline.
+@pytest.fixture
+def slow_set_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop's set-up (its collection of the garbage) made slow on purpose: 30 ms, three 10 ms periods."""
     collect = gc.collect
 
     def slow_collect(*args: int) -> int:
@@ -21,6 +20,13 @@ def test_the_loop_counts_its_deadlines_from_after_its_own_set_up(monkeypatch: py
         return collect(*args)
 
     monkeypatch.setattr(gc, "collect", slow_collect)
+
+
+@pytest.mark.usefixtures("slow_set_up")
+def test_the_loop_counts_its_deadlines_from_after_its_own_set_up() -> None:
+    # The loop collects and freezes the garbage before it starts; in a node process that took 10-15 ms, and
+    # counted from before it the plant began every run 10-15 deadlines behind. The slow set-up must cost no
+    # deadline.
     loop = PeriodicLoop(0.010, fifo=False, name="test")
     stats = loop.run(lambda k, t: None, ticks=5)
     assert stats["ticks"] == 5
@@ -28,17 +34,11 @@ def test_the_loop_counts_its_deadlines_from_after_its_own_set_up(monkeypatch: py
     assert loop.lateness[0] < 5_000_000, loop.lateness[0]  # the first deadline was met (ns)
 
 
-def test_on_start_gives_the_start_instant_after_the_set_up(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.usefixtures("slow_set_up")
+def test_on_start_gives_the_start_instant_after_the_set_up() -> None:
     # A node sets its epoch from on_start: `hil ecu` took it before the loop's set-up (17 ms early, measured),
-    # and every demand frame then looked 10 ms older than it was. With a 30 ms set-up, the instant given is
+    # and every demand frame then looked 10 ms older than it was. With the 30 ms set-up, the instant given is
     # after it, the first deadline's own, and comes once, before the first tick.
-    collect = gc.collect
-
-    def slow_collect(*args: int) -> int:
-        time.sleep(0.030)
-        return collect(*args)
-
-    monkeypatch.setattr(gc, "collect", slow_collect)
     calls: list[tuple[str, int]] = []
     before = time.perf_counter_ns()
     loop = PeriodicLoop(0.010, fifo=False, name="test")

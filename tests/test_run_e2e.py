@@ -7,10 +7,8 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 
@@ -18,7 +16,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from support import marked_pids
+from support import interrupt_when, marked_pids, start_run
 
 from hil.wire.codec import default_dbc_path
 
@@ -234,20 +232,9 @@ def test_an_interrupted_lockstep_run_says_what_its_log_kept(tmp_path: Path) -> N
     """As the real-time run above: summary.json names the log and its frames (it said neither in lockstep), and
     the nodes' buses are closed on the way out (python-can warned of two unclosed ones)."""
     out = tmp_path / "ls"
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--lockstep", "--duration", "100", "--out",
-                             str(out), "--no-progress"], cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     log = out / "candump.log"
-    try:
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 250_000):
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    proc = start_run(uuid.uuid4().hex, out, "--lockstep", "--duration", "100")
+    err = interrupt_when(proc, lambda: log.exists() and log.stat().st_size >= 250_000)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "not properly shut down" not in err, err
     summary = json.loads((out / "summary.json").read_text())

@@ -16,7 +16,7 @@ import uuid
 from pathlib import Path
 
 import pytest
-from support import marked_pids
+from support import interrupt_when, marked_pids, start_run
 
 from hil.run.verdict import EXIT_CODES, judge, worst
 from hil.wire.codec import default_dbc_path
@@ -175,19 +175,8 @@ def test_a_folder_never_mixes_two_runs(tmp_path: Path) -> None:
 def test_sigterm_gives_an_interrupted_verdict(tmp_path: Path) -> None:
     out = tmp_path / "run"
     marker = uuid.uuid4().hex
-    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "run", "--duration", "4", "--out", str(out),
-                          "--no-progress"], cwd=ROOT, env=_env(marker), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not (out / "candump.log").exists():
-            time.sleep(0.1)
-        time.sleep(1.5)
-        p.send_signal(signal.SIGTERM)
-        _, err = p.communicate(timeout=60)
-    finally:
-        if p.poll() is None:
-            p.kill()
+    p = start_run(marker, out, "--duration", "4")
+    err = interrupt_when(p, (out / "candump.log").exists, signal.SIGTERM, settle_s=1.5, wait_s=30)
     assert p.returncode == 130, err
     assert marked_pids(marker) == []
     summary = json.loads((out / "summary.json").read_text())
