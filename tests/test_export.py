@@ -345,6 +345,52 @@ def test_bad_options_are_one_error_line(run_dir: Path, tmp_path: Path, capsys: p
     assert (run_dir / "candump.log").read_text().startswith("(0.000000) vcan0 ")  # the log itself untouched
 
 
+@pytest.mark.parametrize("fmt", ["csv", "blf", "asc"])
+def test_an_export_made_in_small_chunks_is_the_same_file(fmt: str, hostile_log: Path, fd_log: Path, tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """CSV, BLF and ASC are written a chunk of frames at a time (memory that does not grow with the log): chunks
+    of 7 frames, whose edges fall everywhere (between a message's frames, among the odd frames at the end of the
+    hostile log), give the same bytes as one chunk for the whole log."""
+    import hil.analysis.export as export
+
+    for k, (log, dbc) in enumerate(((hostile_log, None), (fd_log, "fd"))):
+        made = []
+        for chunk in (10**9, 7):
+            monkeypatch.setattr(export, "CHUNK", chunk)
+            out = tmp_path / f"{k}-{chunk}.{fmt}"
+            export_log(log, out, fmt, dbc=dbc)
+            data = out.read_bytes()
+            made.append(data.split(b"\n", 1)[1] if fmt == "asc" else data)  # ASC's first line: the time of writing
+        assert len(made[0]) > 1000 and made[1] == made[0], (log.name, fmt)
+
+
+def _mf4_content(path: Path) -> list[tuple[str, str, bytes, bytes]]:
+    """Every channel of every group of an MF4 file: (group, channel, samples, timestamps) as bytes."""
+    out = []
+    with asammdf.MDF(path) as mdf:
+        for gi, group in enumerate(mdf.groups):
+            for ci, ch in enumerate(group.channels):
+                sig = mdf.get(group=gi, index=ci, raw=True)
+                out.append((group.channel_group.acq_name, ch.name, sig.samples.tobytes(), sig.timestamps.tobytes()))
+    return out
+
+
+def test_an_mf4_appended_in_small_chunks_holds_the_same_data(hostile_log: Path, fd_log: Path, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """An MF4 channel group is appended a chunk of samples at a time (asammdf holds about three copies of one
+    append): chunks of 7 give every channel, signals and raw records alike, the same samples and times."""
+    import hil.analysis.export as export
+
+    for k, (log, dbc) in enumerate(((hostile_log, None), (fd_log, "fd"))):
+        made = []
+        for chunk in (10**9, 7):
+            monkeypatch.setattr(export, "CHUNK", chunk)
+            out = tmp_path / f"{k}-{chunk}.mf4"
+            export_log(log, out, "mf4", dbc=dbc)
+            made.append(_mf4_content(out))
+        assert len(made[0]) > 20 and made[1] == made[0], log.name
+
+
 @pytest.mark.parametrize("fmt", ["blf", "mf4"])
 def test_an_interrupted_export_leaves_the_old_file(fmt: str, run_dir: Path, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:

@@ -55,6 +55,10 @@ FORMATS = {"mf4": ".mf4", "blf": ".blf", "asc": ".asc", "csv": ".csv"}
 BUS_CHANNEL = 1
 """The CAN channel number the log's one channel gets in MF4, BLF and ASC (Vector counts from 1)."""
 
+CHUNK = 8192
+"""Frames an export handles at a time (rows of a CSV, messages to BLF and ASC, samples appended to an MF4
+channel group): what bounds its memory beyond the log's decoded arrays."""
+
 _ID_MASK = 0x1FFFFFFF
 _FD_DLC = np.array([n if n <= 8 else {12: 9, 16: 10, 20: 11, 24: 12, 32: 13, 48: 14}.get(n, 15)
                     for n in range(65)], dtype=np.uint8)  # CAN FD data length -> DLC code (ISO 11898-1)
@@ -210,14 +214,17 @@ class _Frames:
         return b"" if self.remote[i] else self.rows[i, : self.length[i]].tobytes()
 
     def messages(self) -> Iterator[can.Message]:
-        """Every frame as a python-can message (absolute timestamps, channel left to the writer: 1)."""
-        for i, (ns, ident, n, err, rtr, fd, brs, esi, ext) in enumerate(zip(
-                self.ns.tolist(), self.ids.tolist(), self.length.tolist(), self.error.tolist(),
-                self.remote.tolist(), self.fd.tolist(), self.brs.tolist(), self.esi.tolist(),
-                self.extended.tolist())):
-            yield can.Message(timestamp=ns / 1e9, arbitration_id=ident, is_extended_id=ext, is_error_frame=err,
-                              is_remote_frame=rtr, is_fd=fd, bitrate_switch=brs, error_state_indicator=esi,
-                              dlc=n, data=self.payload(i), is_rx=True, check=False)
+        """Every frame as a python-can message (absolute timestamps, channel left to the writer: 1), made
+        :data:`CHUNK` frames at a time so that memory does not grow with the log."""
+        for a in range(0, self.n, CHUNK):
+            b = min(a + CHUNK, self.n)
+            for i, (ns, ident, n, err, rtr, fd, brs, esi, ext) in enumerate(zip(
+                    self.ns[a:b].tolist(), self.ids[a:b].tolist(), self.length[a:b].tolist(),
+                    self.error[a:b].tolist(), self.remote[a:b].tolist(), self.fd[a:b].tolist(),
+                    self.brs[a:b].tolist(), self.esi[a:b].tolist(), self.extended[a:b].tolist()), a):
+                yield can.Message(timestamp=ns / 1e9, arbitration_id=ident, is_extended_id=ext, is_error_frame=err,
+                                  is_remote_frame=rtr, is_fd=fd, bitrate_switch=brs, error_state_indicator=esi,
+                                  dlc=n, data=self.payload(i), is_rx=True, check=False)
 
 
 def _signals(log: Log, name: str, notes: list[str]) -> list[tuple[str, str, np.ndarray[Any, Any], Any]]:
@@ -274,7 +281,7 @@ def _write_mf4(tmp: Path, log: Log, frames: _Frames, dbc: tuple[str, bytes] | No
                 result.without_signals += len(ix)
                 continue
             t = log.messages(name)
-            channels = [Signal(values, t, name=s, unit=unit, comment=sig.comment or "",
+            channels = [Signal(values[:CHUNK], t[:CHUNK], name=s, unit=unit, comment=sig.comment or "",
                                display_names={f"{name}.{s}": "message_name", f"{bus}.{name}.{s}": "bus_name"})
                         for s, unit, values, sig in sigs]
             fid = log.codec.frame_id(name)
@@ -282,16 +289,27 @@ def _write_mf4(tmp: Path, log: Log, frames: _Frames, dbc: tuple[str, bytes] | No
                        acq_source=Source(bus, f"{bus}.{name}", f"{name} (0x{fid:X})", Source.SOURCE_BUS,
                                          Source.BUS_TYPE_CAN),
                        comment=f"{name} (0x{fid:X}), {len(ix)} frames decoded with {dbc_name}")
+            group = len(mdf.groups) - 1
+            for a in range(CHUNK, len(t), CHUNK):  # a chunk at a time: asammdf holds about 3 copies of an append
+                mdf.extend(group, [(t[a:a + CHUNK], None)] + [(v[a:a + CHUNK], None) for _, _, v, _ in sigs])
             result.messages += 1
             result.signals += len(channels)
         source = SourceInformation(source_type=SOURCE_BUS, bus_type=BUS_TYPE_CAN)
         for kind, mask in (("CAN_DataFrame", ~frames.error & ~frames.remote), ("CAN_ErrorFrame", frames.error),
                            ("CAN_RemoteFrame", frames.remote)):
             if mask.any():
-                records = _bus_records(kind, frames, mask)
-                mdf.append(Signal(records, frames.t[mask], name=kind, source=source), acq_name=bus,
-                           acq_source=Source(bus, bus, "the log's raw frames", Source.SOURCE_BUS, Source.BUS_TYPE_CAN),
-                           comment=f"{kind}: {int(mask.sum())} raw frames of {log.path.name}")
+                ix = np.flatnonzero(mask)
+                for a in range(0, len(ix), CHUNK):
+                    part = ix[a:a + CHUNK]
+                    records = _bus_records(kind, frames, part)
+                    if a == 0:
+                        mdf.append(Signal(records, frames.t[part], name=kind, source=source), acq_name=bus,
+                                   acq_source=Source(bus, bus, "the log's raw frames", Source.SOURCE_BUS,
+                                                     Source.BUS_TYPE_CAN),
+                                   comment=f"{kind}: {len(ix)} raw frames of {log.path.name}")
+                        group = len(mdf.groups) - 1
+                    else:
+                        mdf.extend(group, [(frames.t[part], None), (records, None)])
         if dbc is not None:
             # embedded, not linked to CAN_DataFrame: asammdf decodes linked bus logging when it opens a file, and
             # every signal would then be there twice
@@ -305,14 +323,15 @@ def _write_mf4(tmp: Path, log: Log, frames: _Frames, dbc: tuple[str, bytes] | No
 
 
 def _bus_records(kind: str, frames: _Frames, mask: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
-    """ASAM MDF bus-logging records of the frames ``mask`` (python-can's MF4Writer layout)."""
+    """ASAM MDF bus-logging records of the frames ``mask`` (a boolean mask or frame numbers; python-can's
+    MF4Writer layout)."""
     fields = [("BusChannel", "<u1"), ("ID", "<u4"), ("IDE", "<u1"), ("DLC", "<u1"), ("DataLength", "<u1")]
     if kind != "CAN_RemoteFrame":
         fields.append(("DataBytes", f"({frames.width},)u1"))
     fields.append(("Dir", "<u1"))
     if kind != "CAN_RemoteFrame":
         fields += [("EDL", "<u1"), ("BRS", "<u1"), ("ESI", "<u1")]
-    rec = np.zeros(int(mask.sum()), dtype=[(f"{kind}.{f}", d) for f, d in fields])
+    rec = np.zeros(len(frames.ids[mask]), dtype=[(f"{kind}.{f}", d) for f, d in fields])
     length = frames.length[mask]
     fd = frames.fd[mask]
     rec[f"{kind}.BusChannel"] = BUS_CHANNEL
@@ -339,40 +358,56 @@ def _write_vector(tmp: Path, fmt: str, frames: _Frames) -> None:
 
 
 def _write_csv(tmp: Path, log: Log, frames: _Frames, result: ExportResult) -> None:
+    """One row per frame, written :data:`CHUNK` rows at a time: the texts of a chunk are made, written and
+    dropped, so that memory does not grow with the log beyond its decoded arrays."""
     codec = log.codec
     header = ["time [s]", "id", "message", "flags", "data"]
-    columns: list[tuple[str, np.ndarray[Any, Any], np.ndarray[Any, Any]]] = []  # column, frame rows, texts
-    message_of = np.full(frames.n, "", dtype=object)
+    # per message with signals: the frames it decoded (file order) and, per signal, its column, values and format
+    tables: list[tuple[np.ndarray[Any, Any], list[tuple[int, np.ndarray[Any, Any], str]]]] = []
+    names = [""]
+    message_of = np.zeros(frames.n, dtype=np.int32)  # index into names: 0 for a frame no message decoded
     for name in codec.message_names:
         ix = frames.decoded[name]
-        message_of[ix] = name
+        names.append(name)
+        message_of[ix] = len(names) - 1
         sigs = _signals(log, name, result.notes)
         if not sigs and len(ix):
             result.without_signals += len(ix)
         if len(ix) and sigs:
             result.messages += 1
             result.signals += len(sigs)
+        cols = []
         for s, unit, values, sig in sigs:
             header.append(f"{name}.{s} [{unit}]" if unit else f"{name}.{s}")
-            columns.append((header[-1], ix, np.char.mod(f"%.{_decimals(sig)}f", values)))
+            cols.append((len(header) - 1, values, f"%.{_decimals(sig)}f"))
+        if cols and len(ix):
+            tables.append((ix, cols))
     decimals = 6 if not (frames.ns % 1000).any() else 9  # candump's microseconds, or the log's nanoseconds
-    body: list[list[str]] = []
-    blank = [""] * len(columns)
-    for i in range(frames.n):
-        ident = int(frames.ids[i])
-        flags = " ".join(f for f, on in (("ERR", frames.error[i]), ("EXT", frames.extended[i]),
-                                         ("RTR", frames.remote[i]), ("FD", frames.fd[i]), ("BRS", frames.brs[i]),
-                                         ("ESI", frames.esi[i])) if on)
-        body.append([f"{frames.t[i]:.{decimals}f}", f"{ident:08X}" if frames.extended[i] else f"{ident:03X}",
-                     str(message_of[i]), flags, frames.payload(i).hex().upper(), *blank])
-    for k, (_, ix, texts) in enumerate(columns):
-        col = 5 + k
-        for i, text in zip(ix.tolist(), texts.tolist()):
-            body[i][col] = text
+    blank = [""] * (len(header) - 5)
+    flag_names = ("ERR", "EXT", "RTR", "FD", "BRS", "ESI")
+    flag_bits = (frames.error.astype(np.uint8) | frames.extended.astype(np.uint8) << 1
+                 | frames.remote.astype(np.uint8) << 2 | frames.fd.astype(np.uint8) << 3
+                 | frames.brs.astype(np.uint8) << 4 | frames.esi.astype(np.uint8) << 5)
+    flag_text = [" ".join(f for k, f in enumerate(flag_names) if bits >> k & 1) for bits in range(64)]
     with open(tmp, "w", encoding="utf-8", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(header)
-        w.writerows(body)
+        for a in range(0, frames.n, CHUNK):
+            b = min(a + CHUNK, frames.n)
+            body = [[f"{t:.{decimals}f}", f"{ident:08X}" if ext else f"{ident:03X}", names[m], flag_text[bits],
+                     frames.payload(i).hex().upper(), *blank]
+                    for i, (t, ident, ext, m, bits) in enumerate(zip(
+                        frames.t[a:b].tolist(), frames.ids[a:b].tolist(), frames.extended[a:b].tolist(),
+                        message_of[a:b].tolist(), flag_bits[a:b].tolist()), a)]
+            for ix, cols in tables:
+                lo, hi = np.searchsorted(ix, (a, b))  # this message's frames in the chunk (ix is in file order)
+                if lo == hi:
+                    continue
+                rows = (ix[lo:hi] - a).tolist()
+                for col, values, fmt in cols:
+                    for r, text in zip(rows, np.char.mod(fmt, values[lo:hi]).tolist()):
+                        body[r][col] = text
+            w.writerows(body)
 
 
 # --- the export -----------------------------------------------------------------------------------------------
