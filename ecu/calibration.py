@@ -14,6 +14,22 @@ import numpy as np
 from core.errors import ConfigError
 
 
+SLOPE_RANGE = (5.0e-9, 500.0e-9)
+"""The eq (21) slopes [A/Pa] a valve's line may have (5..500 mA/MPa; the reference valve's is 43.5)."""
+OFFSET_RANGE = (0.0, 1.0)
+"""The currents at zero drop [A] a valve's line may have (0..1000 mA; the reference valve's is 85.8 mA)."""
+
+
+def line_problem(slope: float, offset: float) -> str | None:
+    """Why a line of eq (21) (``slope`` [A/Pa], ``offset`` [A]) is not a valve's, or None when it may be one:
+    the one rule for a table read from a file, written over UDS and fitted by a calibration."""
+    if SLOPE_RANGE[0] <= slope <= SLOPE_RANGE[1] and OFFSET_RANGE[0] <= offset <= OFFSET_RANGE[1]:
+        return None
+    return (f"{slope * 1e9:.4g} mA/MPa + {offset * 1e3:.4g} mA is not a valve's line (slope "
+            f"{SLOPE_RANGE[0] * 1e9:g}..{SLOPE_RANGE[1] * 1e9:g} mA/MPa, offset {OFFSET_RANGE[0] * 1e3:g}.."
+            f"{OFFSET_RANGE[1] * 1e3:g} mA)")
+
+
 @dataclass(frozen=True)
 class CalibrationTable:
     """Pairs (coil current [A], steady pressure drop [Pa]) and the straight line of eq (21) fitted to them.

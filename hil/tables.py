@@ -18,7 +18,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ecu.calibration import CalibrationTable
+from ecu.calibration import CalibrationTable, line_problem
 from hil.errors import ConfigError
 
 __all__ = ["load_table", "save_table", "table_entry"]
@@ -86,9 +86,9 @@ def load_table(path: str | os.PathLike[str]) -> tuple[list[CalibrationTable], st
             raise ConfigError(f"{where}: 'channel' is {ch!r}, not 1..4")
         slope = _num(where, "slope_mA_per_MPa", entry.get("slope_mA_per_MPa"))
         offset = _num(where, "offset_mA", entry.get("offset_mA"))
-        if not 1.0 <= slope <= 1000.0 or not -1000.0 <= offset <= 1500.0:
-            raise ConfigError(f"{where}: slope {slope} mA/MPa or offset {offset} mA is not a valve's line "
-                              "(slope 1..1000 mA/MPa, offset -1000..1500 mA); recalibrate")
+        problem = line_problem(slope * 1e-3 / MPA, offset * 1e-3)  # the rule of a UDS write
+        if problem is not None:
+            raise ConfigError(f"{where}: {problem}; recalibrate (`hil calibrate`)")
         base = CalibrationTable.from_line(slope * 1e-3 / MPA, offset * 1e-3)
         points = entry.get("points") or []
         try:

@@ -153,6 +153,20 @@ def test_fit_refuses_a_channel_without_usable_points() -> None:
         fit_channels(node.points, 1)
 
 
+def test_fit_refuses_a_line_no_ecu_would_take() -> None:
+    """Drops that fall as the current rises (a valve wired the wrong way, a swapped sensor): the fit's slope is
+    negative. Before, `hil calibrate` wrote that table, a later `--table` refused it, and the ECU's calibration
+    routine put it into the laws; now the fit is refused with the points, by the rule of a UDS write."""
+    from hil.run.calibrate import SweepPoint
+
+    points = [SweepPoint(i, 1.0, [True], [d], 6.0, [6.0 - d]) for i, d in ((230.0, 0.5), (180.0, 2.0), (130.0, 3.5))]
+    with pytest.raises(ConfigError, match=r"channel 1: the fitted line -33.33 mA/MPa \+ 246.7 mA is not a valve's "
+                                          r"line \(slope 5..500 mA/MPa, offset 0..1000 mA\); the points were 230 mA"):
+        fit_channels(points, 1)
+    good = [SweepPoint(i, 1.0, [True], [d], 6.0, [6.0 - d]) for i, d in ((230.0, 3.5), (180.0, 2.0), (130.0, 0.5))]
+    assert fit_channels(good, 1)[0]["table"].slope_mA_per_MPa == pytest.approx(100.0 / 3)
+
+
 @pytest.mark.parametrize(("extra", "message"), [
     (["--out", "/nonexistent-dir/T.json"], "directory /nonexistent-dir does not exist"),
     (["--channels", "5"], "--channels 5: the DBC carries 1..4 channels"),

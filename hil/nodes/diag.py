@@ -32,7 +32,7 @@ from typing import Any
 import can
 import isotp
 
-from ecu.calibration import CalibrationTable
+from ecu.calibration import CalibrationTable, line_problem
 from ecu.dtc import DtcEventKind, DtcKey, DtcManager, FaultClass, lookup
 from ecu.uds import Identification, RoutineState, RoutineStatus, UdsServer
 
@@ -48,8 +48,6 @@ _ISOTP_PARAMS = {"stmin": 0, "blocksize": 32, "tx_data_length": 8, "tx_data_min_
                  "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000, "max_frame_size": 4095}
 RX_QUEUE = 64  #: diagnostic frames kept between two periods, per request ID (block size 32 needs 33)
 ERROR_EVENTS = 20  #: transport errors logged as events; the rest are counted
-_SLOPE_RANGE = (5.0e-9, 500.0e-9)  #: plausible eq (21) slopes [A/Pa] (5..500 mA/MPa)
-_OFFSET_RANGE = (0.0, 1.0)  #: plausible currents at zero drop [A]
 
 
 def _reader(q: deque[isotp.CanMessage]) -> Any:
@@ -289,7 +287,7 @@ class EcuDiagnostics:
             slope, offset = values
             if ch >= node.n or node.tables[ch] is None:
                 return 0x31  # no such channel, or a law without a table
-            if not (_SLOPE_RANGE[0] <= slope <= _SLOPE_RANGE[1] and _OFFSET_RANGE[0] <= offset <= _OFFSET_RANGE[1]):
+            if line_problem(slope, offset) is not None:  # the rule of a table file's lines (hil.tables)
                 return 0x31
             self.set_table(ch, CalibrationTable.from_line(slope, offset), "written over UDS")
             return None

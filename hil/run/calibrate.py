@@ -47,7 +47,7 @@ import can
 import numpy as np
 
 from core.units import MA, MPA
-from ecu.calibration import CalibrationTable
+from ecu.calibration import CalibrationTable, line_problem
 from hil.errors import BusError, ConfigError, HilError
 from hil.nodes.base import (
     FAULT_SENSOR_INVALID,
@@ -507,6 +507,11 @@ def fit_channels(points: Sequence[SweepPoint], channels: int, margin: float = Ca
                 f"drops fall inside.{hint}")
         cur_a = [i * 1e-3 for i, _ in used]
         table = CalibrationTable.fit(cur_a, [d for _, d in used])
+        problem = line_problem(table.slope, table.offset)
+        if problem is not None:  # a table no ECU would take (hil.tables, a UDS write): say so, write none
+            pts = ", ".join(f"{i:g} mA: {d / MPA:.3f}" for i, d in used)
+            raise ConfigError(f"channel {ch + 1}: the fitted line {problem}; the points were {pts} MPa. Check "
+                              f"valve {ch + 1} and its sensors, or give --currents over the valve's working range")
         res = [d - table.drop_for_current(i) for i, d in zip(cur_a, [d for _, d in used])]
         residual = float(math.sqrt(sum(r * r for r in res) / len(res))) / MPA
         out.append({"channel": ch + 1, "table": table, "residual_MPa": residual, "used": used,
