@@ -13,7 +13,6 @@ import numpy as np
 
 from core.errors import ConfigError
 
-
 SLOPE_RANGE = (5.0e-9, 500.0e-9)
 """The eq (21) slopes [A/Pa] a valve's line may have (5..500 mA/MPa; the reference valve's is 43.5)."""
 OFFSET_RANGE = (0.0, 1.0)
