@@ -128,6 +128,18 @@ def test_a_scenario_file_cannot_run_for_ever(tmp_path: Path) -> None:
     _one_error(res, "long.toml", "beyond the longest run this tool takes")
 
 
+@pytest.mark.parametrize("key", ["master_MPa", "demand_MPa"])
+def test_a_profile_before_scenario_time_0_is_refused(tmp_path: Path, key: str) -> None:
+    # accepted before: the point before 0 s bent the profile's first segment, and nothing said so
+    profiles = {"master_MPa": "[[0, 5]]", "demand_MPa": "[[0, 1]]"}
+    profiles[key] = "[[-1, 0], [1, 2]]"
+    path = tmp_path / "early.toml"
+    path.write_text('duration_s = 1\nvalves = ["valve1"]\n' + "".join(f"{k} = {v}\n" for k, v in profiles.items()))
+    res = _hil("run", "--lockstep", "--scenario", str(path), "--out", str(tmp_path / "o"))
+    _one_error(res, "early.toml", f"key '{key}' point 1 is at -1 s, before scenario time 0")
+    assert not (tmp_path / "o").exists()
+
+
 def test_events_are_generated_lazily_in_the_logged_order() -> None:
     sched = FaultSchedule.of(
         Fault("drop", at=0.3, message="PlantPressures", repeat=3, every=0.2),

@@ -13,7 +13,7 @@ files next to this module (``hil plant --list-scenarios``); a user's own is any 
 ``standstill_s`` seconds the rig stands still before scenario time 0, 0..60 (default 0): master and demand
                  held at their first values, RigState wait; an ECU learns its sensors' zeros there
 ``valves``       one valve preset per channel, 1..4 of them (``plant.params.VALVE_PRESETS``)
-``master_MPa``   master-cylinder pressure profile: ``[[t_s, p_MPa], [t_s, p_MPa, "smooth"], ...]``
+``master_MPa``   master-cylinder pressure profile: ``[[t_s, p_MPa], [t_s, p_MPa, "smooth"], ...]``, times >= 0
 ``demand_MPa``   the pressure demand, the same form; one profile for every channel
 
 A point's optional third entry is the shape of the segment that ends there: ``linear`` (default),
@@ -83,6 +83,9 @@ def _profile(where: str, key: str, v: Any) -> Profile:
         if not isinstance(p, list) or len(p) not in (2, 3):
             raise _fail(where, key, f"point {j + 1} is {p!r}, not [t_s, p_MPa] or [t_s, p_MPa, shape]")
         t = _number(where, key, p[0])
+        if t < 0.0:  # scenario time starts at 0 (a standstill comes before it: standstill_s)
+            raise _fail(where, key, f"point {j + 1} is at {t:g} s, before scenario time 0; start the profile at "
+                                    "0 s (for time at rest before it, use standstill_s)")
         pv = _number(where, key, p[1])
         if not 0.0 <= pv <= 10.0:
             raise _fail(where, key, f"point {j + 1} has pressure {pv} MPa, outside the sensors' 0..10 MPa")
