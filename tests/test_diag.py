@@ -205,6 +205,30 @@ def test_the_calibration_routine_from_a_tester() -> None:
         rig.close()
 
 
+def test_the_calibration_is_refused_while_braking_and_taken_once_the_demand_has_stopped() -> None:
+    """A braking demand refuses the routine (NRC 0x22), and the ECU says why in an event. A demand that stopped
+    coming (the rig gone mid-brake) does not: it refused every start until the ECU was reset."""
+    rig = LockstepRig(scenario("tracking"), "smc-lpd")
+    try:
+        rig.advance(2.0)
+        assert rig.ecu.demand[0] > 0.5e6  # braking
+        with client(rig) as c:
+            c.change_session(3)
+            with pytest.raises(NegativeResponseException) as e:
+                c.start_routine(0x0301)
+            assert e.value.response.code == 0x22
+            (why,) = [e[3] for e in rig.ecu.events if e[1] == "CALIBRATION"]
+            assert why.startswith("routine refused (NRC 0x22): a braking demand stands (") and "channel 1" in why
+            rig.plant.step = lambda _t: None  # type: ignore[method-assign]  # the rig stops mid-brake
+            rig.advance(0.5)  # only the ECU runs on, its last demand still standing
+            assert rig.ecu.demand[0] > 0.5e6 and rig.ecu.state == 2  # safe: demand lost
+            c.tester_present()
+            c.start_routine(0x0301)
+            assert c.get_routine_result(0x0301).service_data.routine_status_record[0] == 1  # running
+    finally:
+        rig.close()
+
+
 # --- real processes ---------------------------------------------------------------------------------------------
 
 

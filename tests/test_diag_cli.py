@@ -182,6 +182,33 @@ def test_negative_response_is_one_line_exit_2(rig: Rig) -> None:
     assert "NRC 0x31" in one_line_error(rig.diag("write", "master_pressure", "1.0"))
 
 
+def test_a_refused_calibration_start_says_why() -> None:
+    """NRC 0x22 to the routine's start is the ECU seeing a braking demand: the line says so and what to do."""
+    import argparse
+    import contextlib
+
+    from hil.cli.diag import _routine
+    from hil.run.tester import NegativeResponseError
+
+    class Refusing:
+        nrc = 0x22
+
+        def extended(self, restore: bool) -> Any:
+            return contextlib.nullcontext()
+
+        def routine(self, sub: int, mask: int | None = None) -> dict[str, Any]:
+            raise NegativeResponseError(self.nrc, "RoutineControl 0x0301")
+
+    tester = Refusing()
+    args = argparse.Namespace(results=False, stop=False, wait=False, json=False)
+    with pytest.raises(NegativeResponseError, match=r"NRC 0x22 conditionsNotCorrect for the calibration's start: "
+                                                    r"the ECU calibrates only while no braking demand stands"):
+        _routine(tester, args, None)
+    tester.nrc = 0x7E  # any other NRC as the ECU gave it
+    with pytest.raises(NegativeResponseError, match=r"^ECU answered NRC 0x7E .* for RoutineControl 0x0301$"):
+        _routine(tester, args, None)
+
+
 def test_malformed_input_is_named(rig: Rig) -> None:
     assert "'whel_pressures'" in one_line_error(rig.diag("read", "whel_pressures"))
 

@@ -181,6 +181,8 @@ def cmd_diag(args: argparse.Namespace) -> int:
 
 
 def _routine(tester: Any, args: argparse.Namespace, mask: int | None) -> dict[str, Any]:
+    from hil.run import tester as t
+
     if args.results:
         return tester.routine(3)  # allowed in the default session
     if args.stop:
@@ -188,7 +190,14 @@ def _routine(tester: Any, args: argparse.Namespace, mask: int | None) -> dict[st
             return tester.routine(2)
     # the routine runs only while the extended session lasts: without --wait the session is left to S3
     with tester.extended(restore=args.wait):
-        started = tester.routine(1, mask)
+        try:
+            started = tester.routine(1, mask)
+        except t.NegativeResponseError as err:
+            if err.nrc != 0x22:
+                raise
+            raise t.NegativeResponseError(0x22, "the calibration's start: the ECU calibrates only while no braking "
+                                                "demand stands (every PressureDemand 0); bring the rig to rest, "
+                                                "e.g. `hil plant --scenario calibration`, and start again") from None
         if not args.wait:
             return {**started, "note": "the extended session ends 5 s after the last request and stops the routine: "
                                        "keep it with --wait (TesterPresent) or poll `routine calibrate --results`"}

@@ -301,8 +301,14 @@ class EcuDiagnostics:
         if routine != "calibrate_valves":
             return 0x31
         node = self.node
-        if any(node.demand[: node.n]):
-            return 0x22  # a braking demand stands: not now
+        # a braking demand stands: not now. A demand that has stopped coming (the rig gone mid-brake, a valve rig
+        # that sends none) is no demand: it would refuse every calibration until a reset
+        live = node._demand_empty_periods < node.sensor_timeout_periods
+        braking = [f"{node.demand[ch] / 1e6:.3f} MPa on channel {ch + 1}" for ch in range(node.n) if node.demand[ch]]
+        if live and braking:
+            node.event(node.t, "CALIBRATION", "ecu", f"routine refused (NRC 0x22): a braking demand stands "
+                       f"({', '.join(braking)}); calibrate with every PressureDemand at 0")
+            return 0x22
         mask = int(options[0]) if options else (1 << node.n) - 1
         if mask == 0 or mask >> node.n:
             return 0x31
