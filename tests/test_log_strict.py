@@ -354,6 +354,35 @@ def test_check_log_exit_codes_and_verdict(tmp_path: Path, capsys: pytest.Capture
     assert "junk.log:1: malformed candump -L line" in capsys.readouterr().err
 
 
+def test_check_log_max_rmse_judges_every_channel(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.run.lockstep import run_lockstep
+    from hil.scenarios import scenario
+
+    run_lockstep(scenario("tracking"), "smc-lpd", tmp_path, duration=1.5)
+    log = str(tmp_path / "candump.log")
+    assert main(["check-log", log]) == 0
+    by_ch = json.loads(capsys.readouterr().out)["tracking"]["rmse_MPa_by_channel"]
+    assert len(by_ch) == 3 and 0 < min(by_ch) < max(by_ch)
+    assert main(["check-log", log, "--max-rmse", f"{max(by_ch) * 1.01}"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["verdict"] == "ok" and out["max_rmse_MPa"] == pytest.approx(max(by_ch) * 1.01)
+    between = (min(by_ch) + max(by_ch)) / 2  # some channels pass it, the worst does not
+    assert main(["check-log", log, "--max-rmse", f"{between}"]) == 1
+    captured = capsys.readouterr()
+    failing = [ch for ch, r in enumerate(by_ch, 1) if r > between]
+    out = json.loads(captured.out)
+    assert out["verdict"] == "problems" and [p["kind"] for p in out["problems"]] == ["tracking_rmse"] * len(failing)
+    for ch in failing:
+        assert f"problem: channel {ch}: tracking RMSE {by_ch[ch - 1]:.4f} MPa is above --max-rmse" in captured.err
+    # a log without a scenario's demand: the threshold cannot be met by saying nothing
+    assert main(["check-log", str(SAMPLE), "--max-rmse", "0.02"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert [p["kind"] for p in out["problems"]] == ["tracking_rmse"] and "not judged" in out["problems"][0]["message"]
+    for bad in ("0", "-1", "nan", "inf"):
+        assert main(["check-log", log, "--max-rmse", bad]) == 2
+        assert f"--max-rmse {bad}: give the largest tracking RMSE to accept" in capsys.readouterr().err
+
+
 if __name__ == "__main__":
     count, out_path = int(float(sys.argv[1])), Path(sys.argv[2])
     write_synthetic_log(out_path, count)

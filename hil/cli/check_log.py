@@ -17,6 +17,9 @@ def add_subparser(sub: Any) -> None:
     p.add_argument("--dbc", help="DBC file (default: the packaged dbc/brake_hil.dbc)")
     p.add_argument("--channels", type=int,
                    help="channels to judge tracking on (default: those the rig sent a non-zero demand for)")
+    p.add_argument("--max-rmse", type=float, metavar="MPA",
+                   help="also judge tracking: a channel whose RMSE against the demand is above MPA is a problem "
+                        "(exit 1), as is a log without a scenario's demand to judge it on")
     p.set_defaults(func=cmd_check_log)
 
 
@@ -26,12 +29,19 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     Exit 0 only for a clean log; 1 when it has problems (malformed or cut-short lines, time out of order,
     several channels, FD frames, undecodable frames, CRC failures, frames missing by the alive counters, gaps
     longer than the counter can count (14 cycles), frames of IDs the DBC does not define (the project's own
-    soak and lockstep sync frames excepted), error frames: listed under ``problems``, verdict ``problems``);
+    soak and lockstep sync frames excepted), error frames; with ``--max-rmse``, a channel tracking worse than it
+    or no demand to judge: listed under ``problems``, verdict ``problems``);
     2 (a HilError) when it cannot be read at all.
     """
     from hil.analysis.candump import load_log
     from hil.run.faultmatrix import frame_accounting
 
+    import math
+
+    max_rmse = args.max_rmse
+    if max_rmse is not None and not (math.isfinite(max_rmse) and max_rmse > 0):
+        raise ConfigError(f"--max-rmse {max_rmse:g}: give the largest tracking RMSE to accept, in MPa, above 0 "
+                          "(e.g. --max-rmse 0.02)")
     dbc = dbc_path(args)
     log = load_log(args.log, dbc, strict=False)  # every malformed line a problem, not the end of the read
     if not len(log.frames) and not log.problems:
@@ -89,6 +99,17 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         # e.g. a CAN FD log read with the classic DBC: its problems (listed) say why nothing decodes
         out["tracking"] = None
         problems.append(Problem("tracking", None, f"tracking not judged: {err}", 0))
+    if max_rmse is not None:  # the user's threshold: tracking judged against it, channel by channel
+        out["max_rmse_MPa"] = max_rmse
+        tracking = out["tracking"]
+        if tracking is None:
+            problems.append(Problem("tracking_rmse", None, f"--max-rmse {max_rmse:g} MPa: tracking not judged (no "
+                                    "scenario's demand in the log, or its time runs backwards)", 1))
+        else:
+            for ch, rmse in enumerate(tracking["rmse_MPa_by_channel"], 1):
+                if not rmse <= max_rmse:  # (NaN, no samples in the window, is above too)
+                    problems.append(Problem("tracking_rmse", None, f"channel {ch}: tracking RMSE {rmse:.4f} MPa "
+                                            f"is above --max-rmse {max_rmse:g} MPa", 1))
     # bus facts, not faults of the log file (Log.problems), but not a clean bus either: `hil run` calls a run
     # with them degraded, and so does this verdict
     from hil.nodes.base import SOAK_IDS
