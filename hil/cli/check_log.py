@@ -33,10 +33,10 @@ def cmd_check_log(args: argparse.Namespace) -> int:
     or no demand to judge: listed under ``problems``, verdict ``problems``);
     2 (a HilError) when it cannot be read at all.
     """
+    import math
+
     from hil.analysis.candump import load_log
     from hil.run.faultmatrix import frame_accounting
-
-    import math
 
     max_rmse = args.max_rmse
     if max_rmse is not None and not (math.isfinite(max_rmse) and max_rmse > 0):
