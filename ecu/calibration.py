@@ -24,7 +24,8 @@ def line_problem(slope: float, offset: float) -> str | None:
     the one rule for a table read from a file, written over UDS and fitted by a calibration."""
     if SLOPE_RANGE[0] <= slope <= SLOPE_RANGE[1] and OFFSET_RANGE[0] <= offset <= OFFSET_RANGE[1]:
         return None
-    return (f"{slope * 1e9:.4g} mA/MPa + {offset * 1e3:.4g} mA is not a valve's line (slope "
+    sign = "-" if offset < 0 else "+"
+    return (f"{slope * 1e9:.7g} mA/MPa {sign} {abs(offset) * 1e3:.7g} mA is not a valve's line (slope "
             f"{SLOPE_RANGE[0] * 1e9:g}..{SLOPE_RANGE[1] * 1e9:g} mA/MPa, offset {OFFSET_RANGE[0] * 1e3:g}.."
             f"{OFFSET_RANGE[1] * 1e3:g} mA)")
 

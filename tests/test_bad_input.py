@@ -326,7 +326,8 @@ def test_a_table_nested_too_deeply_is_one_line(tmp_path: Path, capsys: pytest.Ca
     # accepted before (the file's range was 1..1000 mA/MPa, -1000..1500 mA), though a UDS write refused it
     ('{"channels": [{"channel": 1, "slope_mA_per_MPa": 800, "offset_mA": 85.8}]}',
      "800 mA/MPa + 85.8 mA is not a valve's line (slope 5..500 mA/MPa, offset 0..1000 mA); recalibrate"),
-    ('{"channels": [{"channel": 1, "slope_mA_per_MPa": 43.5, "offset_mA": -20}]}', "+ -20 mA is not a valve's"),
+    ('{"channels": [{"channel": 1, "slope_mA_per_MPa": 43.5, "offset_mA": -20}]}',
+     "43.5 mA/MPa - 20 mA is not a valve's"),
 ])
 def test_a_table_with_a_typo_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str,
                                         expected: str) -> None:

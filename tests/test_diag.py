@@ -24,6 +24,7 @@ from udsoncan.connections import PythonIsoTpConnection
 from udsoncan.exceptions import NegativeResponseException
 
 from ecu.dtc import lookup
+from hil.nodes.diag import ERROR_EVENTS
 from hil.run.diaglink import LockstepIsoTpConnection, LockstepRig, client_config
 from hil.run.faults import Fault, FaultSchedule
 from hil.scenarios import scenario
@@ -205,26 +206,97 @@ def test_the_calibration_routine_from_a_tester() -> None:
         rig.close()
 
 
-def test_the_calibration_is_refused_while_braking_and_taken_once_the_demand_has_stopped() -> None:
-    """A braking demand refuses the routine (NRC 0x22), and the ECU says why in an event. A demand that stopped
-    coming (the rig gone mid-brake) does not: it refused every start until the ECU was reset."""
+def _start(c: Client) -> int | None:
+    """The calibration routine started: None, or the NRC it got."""
+    try:
+        c.start_routine(0x0301)
+    except NegativeResponseException as e:
+        return int(e.response.code)
+    return None
+
+
+@pytest.mark.parametrize("fault", [None, "corrupt_crc", "drop"])
+def test_the_calibration_is_refused_while_braking(fault: str | None) -> None:
+    """A braking demand refuses the routine (NRC 0x22), and the ECU says why in an event. Demand frames that
+    fail E2E, or a few lost ones, are still a rig braking: refused too (a review found both let it start)."""
+    rig = LockstepRig(scenario("tracking"), "smc-lpd")
+    demand_id = rig.codec.frame_id("BrakePressureDemand")
+    send = rig.plant.bus.send
+    sent: list[int] = []
+
+    def faulty(msg: can.Message, timeout: float | None = None) -> None:  # from 1.5 s of the rig's run
+        if msg.arbitration_id == demand_id and rig.t >= 1.5:
+            sent.append(1)
+            if fault == "drop" and len(sent) <= 20:  # twenty frames lost, 0.2 s
+                return
+            if fault == "corrupt_crc":  # every one from here with its CRC broken
+                msg.data[-1] ^= 0xFF
+        send(msg, timeout)
+
+    rig.plant.bus.send = faulty  # type: ignore[method-assign]
+    try:
+        rig.advance(1.56)
+        assert rig.ecu.demand[0] > 0.5e6 and (fault is None or len(sent) >= 5)  # braking
+        with client(rig) as c:
+            c.change_session(3)
+            if fault is not None:  # the ECU sees the fault: no usable demand for periods, and it went safe
+                assert rig.ecu._demand_empty_periods >= 2 and rig.ecu.state == 2
+            for _ in range(ERROR_EVENTS + 2):  # a tester retrying: refused every time, the events capped
+                assert _start(c) == 0x22
+            why = [e[3] for e in rig.ecu.events if e[1] == "CALIBRATION"]
+            assert len(why) == ERROR_EVENTS and rig.ecu.diag.refused_starts == ERROR_EVENTS + 2
+            assert why[0].startswith("routine refused (NRC 0x22): a braking demand stands (") and "channel 1" in why[0]
+            assert why[-1].endswith("(further refusals are only counted)")
+            assert not any(e[1] == "CALIBRATION" and "started" in e[3] for e in rig.ecu.events)
+    finally:
+        rig.close()
+
+
+def test_the_calibration_is_taken_once_the_demand_has_stopped_for_a_second() -> None:
+    """A demand that stopped coming (the rig gone mid-brake) refused every start until the ECU was reset."""
     rig = LockstepRig(scenario("tracking"), "smc-lpd")
     try:
         rig.advance(2.0)
-        assert rig.ecu.demand[0] > 0.5e6  # braking
+        rig.plant.step = lambda _t: None  # type: ignore[method-assign]  # the rig stops mid-brake
         with client(rig) as c:
             c.change_session(3)
-            with pytest.raises(NegativeResponseException) as e:
-                c.start_routine(0x0301)
-            assert e.value.response.code == 0x22
-            (why,) = [e[3] for e in rig.ecu.events if e[1] == "CALIBRATION"]
-            assert why.startswith("routine refused (NRC 0x22): a braking demand stands (") and "channel 1" in why
-            rig.plant.step = lambda _t: None  # type: ignore[method-assign]  # the rig stops mid-brake
-            rig.advance(0.5)  # only the ECU runs on, its last demand still standing
+            rig.advance(0.8)  # only the ECU runs on, its last demand still standing
             assert rig.ecu.demand[0] > 0.5e6 and rig.ecu.state == 2  # safe: demand lost
             c.tester_present()
-            c.start_routine(0x0301)
+            assert _start(c) == 0x22  # 0.8 s: a rig that may come back
+            rig.advance(0.3)
+            c.tester_present()
+            assert _start(c) is None
             assert c.get_routine_result(0x0301).service_data.routine_status_record[0] == 1  # running
+    finally:
+        rig.close()
+
+
+def test_the_routine_fits_only_the_channels_of_its_mask() -> None:
+    """A valve masked out of the routine (known bad: here its drops fall as the current rises) does not fail it
+    for the others; before, every channel was fitted and the bad one's line failed the routine."""
+    from hil.run.calibrate import SweepPoint
+
+    rig = LockstepRig(scenario("tracking-4ch"), "smc-lpd")
+    try:
+        diag = rig.ecu.diag
+        good, bad = ((230.0, 3.5), (180.0, 2.0), (130.0, 0.5)), ((230.0, 0.5), (180.0, 2.0), (130.0, 3.5))
+        points = [SweepPoint(g[0], 1.0, [True] * 4, [g[1], b[1], g[1], g[1]], 6.0, [0.0] * 4)
+                  for g, b in zip(good, bad)]
+
+        class Done:  # what the finished sweep leaves: its points, no error
+            error = None
+            _tx_counter: dict[str, int] = {}
+
+        Done.points = points  # type: ignore[attr-defined]
+        for mask, state in ((0b1101, "COMPLETED"), (0b0011, "FAILED")):  # channel 2 out of the mask, then in
+            diag.calibration, diag._mask = Done(), mask
+            diag._finish_calibration(rig.t, stopped=False)
+            assert diag._routine.state.name == state, [e for e in rig.ecu.events if e[1] == "CALIBRATION"]
+            if state == "COMPLETED":  # channel 2's results not given, and its table left as it was
+                results = diag._routine.results
+                assert all(math.isnan(v) for v in results[2:4]) and not any(math.isnan(v) for v in results[4:8])
+        assert "channel 2: the fitted line -33.33333 mA/MPa" in rig.ecu.events[-2][3]
     finally:
         rig.close()
 

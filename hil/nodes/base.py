@@ -464,6 +464,14 @@ class Node:
         """Per consumed message: state now, counts of every check status and of every transition."""
         return {rx.name: rx.receiver.summary() for rx in self._rx.values()}
 
+    def last_arrival(self, name: str) -> float | None:
+        """Timestamp of the newest frame of consumed message ``name`` to arrive, whatever its E2E check said
+        [s since the epoch]; None before the first."""
+        for rx in self._rx.values():
+            if rx.name == name:
+                return rx.last_stamp
+        raise KeyError(name)
+
     def receiver(self, name: str) -> E2EReceiver:
         """The E2E receiver of consumed message ``name``."""
         for rx in self._rx.values():

@@ -47,7 +47,11 @@ IDENTIFICATION = Identification(spare_part_number="BHIL-ECU-0001", serial_number
 _ISOTP_PARAMS = {"stmin": 0, "blocksize": 32, "tx_data_length": 8, "tx_data_min_length": 8, "tx_padding": 0xAA,
                  "rx_flowcontrol_timeout": 1000, "rx_consecutive_frame_timeout": 1000, "max_frame_size": 4095}
 RX_QUEUE = 64  #: diagnostic frames kept between two periods, per request ID (block size 32 needs 33)
-ERROR_EVENTS = 20  #: transport errors logged as events; the rest are counted
+ERROR_EVENTS = 20  #: transport errors (and refused calibration starts) logged as events; the rest are counted
+DEMAND_STANDS_S = 1.0
+"""How long after its last BrakePressureDemand frame (any E2E status) a non-zero demand still refuses the
+calibration routine: frames that fail E2E, or a few lost ones, are a rig still braking; a second of none is
+a rig gone."""
 
 
 def _reader(q: deque[isotp.CanMessage]) -> Any:
@@ -90,6 +94,7 @@ class EcuDiagnostics:
         self.transport_errors = 0
         self.rx_dropped = 0  #: diagnostic frames dropped: the receive queue was full
         self.busy_dropped = 0  #: requests dropped: the previous response was still being sent
+        self.refused_starts = 0  #: calibration starts refused (NRC 0x22) while a braking demand stood
 
     # -- transport
 
@@ -301,13 +306,18 @@ class EcuDiagnostics:
         if routine != "calibrate_valves":
             return 0x31
         node = self.node
-        # a braking demand stands: not now. A demand that has stopped coming (the rig gone mid-brake, a valve rig
-        # that sends none) is no demand: it would refuse every calibration until a reset
-        live = node._demand_empty_periods < node.sensor_timeout_periods
+        # a braking demand stands: not now. Its frames count while they come, E2E-failing ones too; a demand
+        # whose frames stopped DEMAND_STANDS_S ago (a rig gone mid-brake, a valve rig that sends none) no longer
+        # does: it would refuse every calibration until a reset
+        last = node.last_arrival("BrakePressureDemand")
+        live = last is not None and node.epoch + node.t - last < DEMAND_STANDS_S
         braking = [f"{node.demand[ch] / 1e6:.3f} MPa on channel {ch + 1}" for ch in range(node.n) if node.demand[ch]]
         if live and braking:
-            node.event(node.t, "CALIBRATION", "ecu", f"routine refused (NRC 0x22): a braking demand stands "
-                       f"({', '.join(braking)}); calibrate with every PressureDemand at 0")
+            self.refused_starts += 1
+            if self.refused_starts <= ERROR_EVENTS:  # a tester retrying must not push the faults out of the log
+                more = " (further refusals are only counted)" if self.refused_starts == ERROR_EVENTS else ""
+                node.event(node.t, "CALIBRATION", "ecu", f"routine refused (NRC 0x22): a braking demand stands "
+                           f"({', '.join(braking)}); calibrate with every PressureDemand at 0{more}")
             return 0x22
         mask = int(options[0]) if options else (1 << node.n) - 1
         if mask == 0 or mask >> node.n:
@@ -344,7 +354,7 @@ class EcuDiagnostics:
             self._finish_calibration(t, stopped=False)
 
     def _finish_calibration(self, t: float, stopped: bool) -> None:
-        from hil.run.calibrate import fit_channels
+        from hil.run.calibrate import fit_channel
 
         cal, self.calibration = self.calibration, None
         node = self.node
@@ -354,8 +364,8 @@ class EcuDiagnostics:
             self._routine = RoutineStatus(RoutineState.STOPPED if stopped else RoutineState.FAILED, (math.nan,) * 8)
             node.event(t, "CALIBRATION", "ecu", f"routine ended without a table: {why}")
         else:
-            try:
-                fits = fit_channels(cal.points, node.n)
+            try:  # the channels of the mask only: masking out a valve known to be bad is what the mask is for
+                fits = {ch: fit_channel(cal.points, ch) for ch in range(node.n) if self._mask >> ch & 1}
             except Exception as err:  # too few usable points: the routine failed, the laws keep their tables
                 self._routine = RoutineStatus(RoutineState.FAILED, (math.nan,) * 8)
                 node.event(t, "CALIBRATION", "ecu", f"routine failed: {err}")
@@ -379,6 +389,7 @@ class EcuDiagnostics:
         """For the node's summary: every DTC that has failed since the last clear, with its status."""
         return {"requests": self.requests, "responses": self.responses, "transport_errors": self.transport_errors,
                 "rx_dropped": self.rx_dropped, "busy_dropped": self.busy_dropped,
+                "refused_calibration_starts": self.refused_starts,
                 "session": self.server.session,
                 "dtcs": [{"code": f"{r.entry.display}", "name": r.entry.name, "status": f"0x{r.status:02X}"}
                          for r in self.dtcs.records() if r.status & 0x2C]}

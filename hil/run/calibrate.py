@@ -476,47 +476,50 @@ def _exclusion(drop: float, pm: float, margin: float) -> str | None:
 
 def fit_channels(points: Sequence[SweepPoint], channels: int, margin: float = CalibrateNode.DROP_MARGIN
                  ) -> list[dict[str, Any]]:
-    """Per channel: the eq (21) fit of the usable points, with the excluded ones and the residual.
+    """Per channel 1..``channels``: :func:`fit_channel`. ConfigError for the first channel that cannot be fitted."""
+    return [fit_channel(points, ch, margin) for ch in range(channels)]
 
-    Returns dicts with ``table`` (:class:`CalibrationTable`), ``residual_MPa``, ``used`` and ``excluded``
-    (``[current_mA, drop_MPa, why]``), ``settled``. ConfigError if a channel has fewer than two usable points.
+
+def fit_channel(points: Sequence[SweepPoint], ch: int, margin: float = CalibrateNode.DROP_MARGIN) -> dict[str, Any]:
+    """The eq (21) fit of channel ``ch`` (0-based) over the usable points, with the excluded ones and the residual.
+
+    Returns a dict with ``table`` (:class:`CalibrationTable`), ``residual_MPa``, ``used`` and ``excluded``
+    (``[current_mA, drop_MPa, why]``), ``settled``. ConfigError if fewer than two points are usable, or if the
+    fitted line is no valve's (:func:`ecu.calibration.line_problem`).
     """
-    out = []
-    for ch in range(channels):
-        used: list[tuple[float, float]] = []
-        excluded: list[list[Any]] = []
-        for p in points:
-            d = p.drop_MPa[ch] * MPA
-            why = _exclusion(d, p.master_MPa * MPA, margin)
-            if why is None:
-                used.append((p.current_mA, d))
-            else:
-                excluded.append([p.current_mA, round(p.drop_MPa[ch], 6), why])
-        if len(used) < 2:
-            drops = ", ".join(f"{p.current_mA:g} mA: {p.drop_MPa[ch]:.3f}" for p in points)
-            hint = ""
-            if points and all(p.drop_MPa[ch] * MPA <= margin for p in points):
-                hint = (" Every drop is about 0: the wheel was already at the master pressure (was the master up "
-                        "before the highest current was on? start the rig with `--start ecu`), or there is no "
-                        f"valve on channel {ch + 1} (--channels larger than the plant's)")
-            elif points and all(p.drop_MPa[ch] * MPA >= p.master_MPa * MPA - margin for p in points):
-                hint = f" The wheel stayed at 0: give lower --currents, or check valve {ch + 1}'s hydraulics"
-            raise ConfigError(
-                f"channel {ch + 1}: only {len(used)} of {len(points)} points have a drop inside "
-                f"{margin / MPA:g} MPa .. master - {margin / MPA:g} MPa ({drops} MPa); choose --currents whose "
-                f"drops fall inside.{hint}")
-        cur_a = [i * 1e-3 for i, _ in used]
-        table = CalibrationTable.fit(cur_a, [d for _, d in used])
-        problem = line_problem(table.slope, table.offset)
-        if problem is not None:  # a table no ECU would take (hil.tables, a UDS write): say so, write none
-            pts = ", ".join(f"{i:g} mA: {d / MPA:.3f}" for i, d in used)
-            raise ConfigError(f"channel {ch + 1}: the fitted line {problem}; the points were {pts} MPa. Check "
-                              f"valve {ch + 1} and its sensors, or give --currents over the valve's working range")
-        res = [d - table.drop_for_current(i) for i, d in zip(cur_a, [d for _, d in used])]
-        residual = float(math.sqrt(sum(r * r for r in res) / len(res))) / MPA
-        out.append({"channel": ch + 1, "table": table, "residual_MPa": residual, "used": used,
-                    "excluded": excluded, "settled": [bool(p.settled[ch]) for p in points]})
-    return out
+    used: list[tuple[float, float]] = []
+    excluded: list[list[Any]] = []
+    for p in points:
+        d = p.drop_MPa[ch] * MPA
+        why = _exclusion(d, p.master_MPa * MPA, margin)
+        if why is None:
+            used.append((p.current_mA, d))
+        else:
+            excluded.append([p.current_mA, round(p.drop_MPa[ch], 6), why])
+    if len(used) < 2:
+        drops = ", ".join(f"{p.current_mA:g} mA: {p.drop_MPa[ch]:.3f}" for p in points)
+        hint = ""
+        if points and all(p.drop_MPa[ch] * MPA <= margin for p in points):
+            hint = (" Every drop is about 0: the wheel was already at the master pressure (was the master up "
+                    "before the highest current was on? start the rig with `--start ecu`), or there is no "
+                    f"valve on channel {ch + 1} (--channels larger than the plant's)")
+        elif points and all(p.drop_MPa[ch] * MPA >= p.master_MPa * MPA - margin for p in points):
+            hint = f" The wheel stayed at 0: give lower --currents, or check valve {ch + 1}'s hydraulics"
+        raise ConfigError(
+            f"channel {ch + 1}: only {len(used)} of {len(points)} points have a drop inside "
+            f"{margin / MPA:g} MPa .. master - {margin / MPA:g} MPa ({drops} MPa); choose --currents whose "
+            f"drops fall inside.{hint}")
+    cur_a = [i * 1e-3 for i, _ in used]
+    table = CalibrationTable.fit(cur_a, [d for _, d in used])
+    problem = line_problem(table.slope, table.offset)
+    if problem is not None:  # a table no ECU would take (hil.tables, a UDS write): say so, write none
+        pts = ", ".join(f"{i:g} mA: {d / MPA:.3f}" for i, d in used)
+        raise ConfigError(f"channel {ch + 1}: the fitted line {problem}; the points were {pts} MPa. Check "
+                          f"valve {ch + 1} and its sensors, or give --currents over the valve's working range")
+    res = [d - table.drop_for_current(i) for i, d in zip(cur_a, [d for _, d in used])]
+    residual = float(math.sqrt(sum(r * r for r in res) / len(res))) / MPA
+    return {"channel": ch + 1, "table": table, "residual_MPa": residual, "used": used, "excluded": excluded,
+            "settled": [bool(p.settled[ch]) for p in points]}
 
 
 def write_table(path: str | os.PathLike[str], fits: list[dict[str, Any]], node: CalibrateNode,
