@@ -20,7 +20,7 @@ KEYS = (
     "rt_nofifo_p99_lateness_us", "rt_nofifo_max_lateness_us", "rt_nofifo_miss_ratio", "rt_nofifo_sched_fifo",
     "e2e_latency_p50_ms", "e2e_latency_p99_ms", "e2e_plant_missed_deadlines", "e2e_commands_lost",
     "bus_load_500k", "vector_valve_steps_per_s",
-    "vector_matches_scalar", "export_csv_bytes_per_frame", "export_blf_bytes_per_frame",
+    "vector_matches_scalar", "export_read_bytes_per_frame", "export_csv_bytes_per_frame", "export_blf_bytes_per_frame",
     "export_mf4_bytes_per_frame",
 )
 
@@ -44,7 +44,8 @@ def test_bench_smoke_prints_and_writes_every_key(tmp_path: Path, capsys: pytest.
     assert data["bus_load_500k"] == pytest.approx(0.4887, abs=1e-3)
     assert data["details"]["machine"]["cpus"] >= 1
     em = data["details"]["export_memory"]
-    assert em["frames"][1] > em["frames"][0] > 0 and all(p > 0 for p in em["csv"]["peak_bytes"])
+    assert em["frames"][1] > em["frames"][0] > 0 and em["held_bytes_per_frame"] > 0
+    assert data["export_csv_bytes_per_frame"] > 0  # short logs: the rows of one chunk grow with the frames
     assert not multiprocessing.active_children()  # every child of the e2e harness was reaped
 
 

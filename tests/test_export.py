@@ -81,6 +81,19 @@ def hostile_log(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     return path
 
 
+@pytest.fixture(scope="module")
+def odd_log(hostile_log: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The hostile log with 20 more remote frames and 20 more error frames: several chunks of 7 of each."""
+    lines = hostile_log.read_text().splitlines()
+    stamp = lines[-1].split(" ", 1)[0].strip("()")
+    t = int(stamp.split(".")[0]) * 10**9 + int(stamp.split(".")[1]) * 1000
+    for k in range(40):
+        lines.append(_line(t + (k + 1) * 100_000, "123#R3" if k % 2 else "20000080#0000000000000000"))
+    path = tmp_path_factory.mktemp("odd") / "odd.log"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def _independent(path: Path, dbc: Path) -> tuple[list[can.Message], dict[str, Any]]:
     """The log read by python-can's candump reader and decoded by cantools: no code of this project."""
     msgs = list(can.CanutilsLogReader(path))
@@ -346,14 +359,14 @@ def test_bad_options_are_one_error_line(run_dir: Path, tmp_path: Path, capsys: p
 
 
 @pytest.mark.parametrize("fmt", ["csv", "blf", "asc"])
-def test_an_export_made_in_small_chunks_is_the_same_file(fmt: str, hostile_log: Path, fd_log: Path, tmp_path: Path,
+def test_an_export_made_in_small_chunks_is_the_same_file(fmt: str, odd_log: Path, fd_log: Path, tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     """CSV, BLF and ASC are written a chunk of frames at a time (memory that does not grow with the log): chunks
     of 7 frames, whose edges fall everywhere (between a message's frames, among the odd frames at the end of the
     hostile log), give the same bytes as one chunk for the whole log."""
     import hil.analysis.export as export
 
-    for k, (log, dbc) in enumerate(((hostile_log, None), (fd_log, "fd"))):
+    for k, (log, dbc) in enumerate(((odd_log, None), (fd_log, "fd"))):
         made = []
         for chunk in (10**9, 7):
             monkeypatch.setattr(export, "CHUNK", chunk)
@@ -375,13 +388,13 @@ def _mf4_content(path: Path) -> list[tuple[str, str, bytes, bytes]]:
     return out
 
 
-def test_an_mf4_appended_in_small_chunks_holds_the_same_data(hostile_log: Path, fd_log: Path, tmp_path: Path,
+def test_an_mf4_appended_in_small_chunks_holds_the_same_data(odd_log: Path, fd_log: Path, tmp_path: Path,
                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """An MF4 channel group is appended a chunk of samples at a time (asammdf holds about three copies of one
     append): chunks of 7 give every channel, signals and raw records alike, the same samples and times."""
     import hil.analysis.export as export
 
-    for k, (log, dbc) in enumerate(((hostile_log, None), (fd_log, "fd"))):
+    for k, (log, dbc) in enumerate(((odd_log, None), (fd_log, "fd"))):
         made = []
         for chunk in (10**9, 7):
             monkeypatch.setattr(export, "CHUNK", chunk)

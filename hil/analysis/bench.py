@@ -15,8 +15,9 @@ What each key means and how it is measured is in docs/performance.md; in short:
   as processes on the local bus, see hil.analysis.latency, with ``e2e_plant_missed_deadlines`` and
   ``e2e_commands_lost`` of that run beside them (a VM that takes the plant's CPU away shows there, and every
   command it delays by a tick shows in the p99); ``bus_oneway_*``: one frame through the local broker;
-* ``export_{csv,blf,mf4}_bytes_per_frame``: how much an export's peak memory grows per frame of the log
-  (tracemalloc, two lockstep logs; ``details.export_memory`` has the peaks and their ratio to the log's size);
+* ``export_read_bytes_per_frame``, ``export_{csv,blf,mf4}_bytes_per_frame``: how much an export's peak memory
+  grows per frame of the log, in its read phase and in each format's write phase (tracemalloc, two lockstep
+  logs; ``details.export_memory`` has the peaks);
 * ``bus_load_500k``: worst-case load of the DBC's frames with 4 channels at 500 kbit/s (hil.wire.busload);
 * ``vector_valve_steps_per_s``: plant.vector stepping N toleranced valves at once, best N over a sweep
   (``vector_best_n``); ``vector_matches_scalar``: a short check against the scalar plant;
@@ -217,39 +218,67 @@ def lockstep_breakdown(table: Any, scenario_name: str = "tracking-1ch", duration
 
 def export_memory(table: Any, durations: tuple[float, float] = (2.0, 6.0),
                   formats: tuple[str, ...] = ("csv", "blf", "mf4")) -> dict[str, Any]:
-    """How an export's memory grows with the log: ``hil.analysis.export.export_log`` of two lockstep logs
-    (tracking-1ch, smc-lpd) of ``durations`` simulated seconds, its peak of traced allocations (tracemalloc:
-    Python objects and numpy arrays) for each; ``bytes_per_frame`` is the slope between the two, what every
-    further frame of a log costs at the peak, and ``peak_over_log`` the longer log's peak over its size in bytes.
-    Allocation counts, not the clock: the same on a busy machine."""
+    """How an export's memory grows with the log, its reading and its writing apart.
+
+    ``hil.analysis.export.export_log`` of two lockstep logs (tracking-1ch, smc-lpd) of ``durations`` simulated
+    seconds, under tracemalloc (Python objects and numpy arrays). The read phase (the strict reader and the
+    frame arrays) and the write phase (decoding the signals and writing the file) are measured apart: the peak
+    of each above what was held when it began. ``read_bytes_per_frame`` and, per format, ``bytes_per_frame``
+    are the slopes between the two logs: what every further frame of a log costs at that phase's peak;
+    ``held_bytes_per_frame`` what the read phase leaves held for the writing (the log's arrays). The reader's
+    fixed buffers (1 MiB blocks; about 10 MB at its peak) stay out of the write phase's figure. Allocation
+    counts, not the clock: the same on a busy machine."""
     import tracemalloc
 
-    from hil.analysis.export import export_log
+    import hil.analysis.export as export
     from hil.run.lockstep import run_lockstep
     from hil.scenarios import scenario
 
     sc = scenario("tracking-1ch")
     out: dict[str, Any] = {"durations_s": list(durations)}
-    with tempfile.TemporaryDirectory(prefix="hil-bench-export-") as d:
-        logs = []
-        for k, dur in enumerate(durations):
-            run = Path(d) / f"run{k}"
-            res = run_lockstep(sc, "smc-lpd", run, table=table, duration=dur)
-            logs.append((run / "candump.log", int(res["recorder"]["frames"])))
-        out["frames"] = [n for _, n in logs]
-        for fmt in formats:
-            export_log(logs[0][0], Path(d) / f"out.{fmt}", fmt)  # imports (asammdf) and caches, not counted
-            peaks = []
-            for log, _ in logs:
-                tracemalloc.start()
-                try:
-                    export_log(log, Path(d) / f"out.{fmt}", fmt)
-                    peaks.append(tracemalloc.get_traced_memory()[1])
-                finally:
-                    tracemalloc.stop()
-            (_, n0), (log1, n1) = logs
-            out[fmt] = {"peak_bytes": peaks, "bytes_per_frame": (peaks[1] - peaks[0]) / (n1 - n0),
-                        "peak_over_log": peaks[1] / log1.stat().st_size}
+    phases: dict[str, int] = {}
+
+    def mark(name: str) -> None:  # the read phase ends: its peak, then the write phase from what is held now
+        if not tracemalloc.is_tracing():
+            return
+        held, peak = tracemalloc.get_traced_memory()
+        phases[name] = peak - phases["start"]
+        phases["held"] = held
+        tracemalloc.reset_peak()
+
+    original = export._phase
+    export._phase = mark  # type: ignore[assignment]
+    try:
+        with tempfile.TemporaryDirectory(prefix="hil-bench-export-") as d:
+            logs = []
+            for k, dur in enumerate(durations):
+                run = Path(d) / f"run{k}"
+                res = run_lockstep(sc, "smc-lpd", run, table=table, duration=dur)
+                logs.append((run / "candump.log", int(res["recorder"]["frames"])))
+            out["frames"] = n = [f for _, f in logs]
+            reads: list[int] = []
+            held: list[int] = []  # what the read phase leaves for the writing: the log's arrays
+            for fmt in formats:
+                export.export_log(logs[0][0], Path(d) / f"out.{fmt}", fmt)  # imports (asammdf), caches: not counted
+                writes = []
+                for log, _ in logs:
+                    tracemalloc.start()
+                    try:
+                        phases["start"] = tracemalloc.get_traced_memory()[0]
+                        export.export_log(log, Path(d) / f"out.{fmt}", fmt)
+                        writes.append(tracemalloc.get_traced_memory()[1] - phases["held"])
+                        if len(reads) < len(logs):
+                            reads.append(phases["read"])
+                            held.append(phases["held"] - phases["start"])
+                    finally:
+                        tracemalloc.stop()
+                out[fmt] = {"write_peak_bytes": writes, "bytes_per_frame": (writes[1] - writes[0]) / (n[1] - n[0])}
+            out["read_peak_bytes"] = reads
+            out["read_bytes_per_frame"] = (reads[1] - reads[0]) / (n[1] - n[0])
+            out["held_after_read_bytes"] = held
+            out["held_bytes_per_frame"] = (held[1] - held[0]) / (n[1] - n[0])
+    finally:
+        export._phase = original  # type: ignore[assignment]
     return out
 
 
@@ -404,6 +433,7 @@ def measure(mode: str = "full", progress: Callable[[str], None] | None = None,
     say("export memory")
     spans = {"smoke": (0.1, 0.3), "quick": (10.0, 40.0)}.get(mode, (20.0, 120.0))  # simulated s of the two logs
     em = export_memory(table, spans)
+    res["export_read_bytes_per_frame"] = em["read_bytes_per_frame"]
     for fmt in ("csv", "blf", "mf4"):
         res[f"export_{fmt}_bytes_per_frame"] = em[fmt]["bytes_per_frame"]
     details["export_memory"] = em

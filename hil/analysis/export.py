@@ -438,6 +438,11 @@ def _atomic(target: Path) -> Iterator[Path]:
         raise
 
 
+def _phase(name: str) -> None:
+    """Where an export's reading ends and its writing begins: a no-op, there for the memory benchmark
+    (``hil.analysis.bench.export_memory`` replaces it to measure the two phases apart)."""
+
+
 def export_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str], fmt: str, dbc: Any = None,
                channel: str | None = None) -> ExportResult:
     """Write the candump log ``log_path`` as ``fmt`` (:data:`FORMATS`) to ``out``, atomically.
@@ -459,6 +464,7 @@ def export_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str], fm
                           f"e.g. --out {source.with_suffix(FORMATS[fmt])}")
     log, read = read_for_export(source, dbc, channel)
     frames = _Frames(log, read)
+    _phase("read")
     result = ExportResult(
         path=target, format=fmt, frames=frames.n, messages=0, signals=0,
         decoded=sum(log.counts().values()), unknown_id=frames.unknown, undecodable=len(log.undecodable),
