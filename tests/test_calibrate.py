@@ -161,7 +161,8 @@ def test_fit_refuses_a_line_no_ecu_would_take() -> None:
 
     points = [SweepPoint(i, 1.0, [True], [d], 6.0, [6.0 - d]) for i, d in ((230.0, 0.5), (180.0, 2.0), (130.0, 3.5))]
     with pytest.raises(ConfigError, match=r"channel 1: the fitted line -33.33333 mA/MPa \+ 246.6667 mA is not a "
-                                          r"valve's line \(slope 5..500 mA/MPa, offset 0..1000 mA\); the points were 230 mA"):
+                                          r"valve's line \(slope 5..500 mA/MPa, offset 0..1000 mA\); the points "
+                                          r"were 230 mA"):
         fit_channels(points, 1)
     good = [SweepPoint(i, 1.0, [True], [d], 6.0, [6.0 - d]) for i, d in ((230.0, 3.5), (180.0, 2.0), (130.0, 0.5))]
     assert fit_channels(good, 1)[0]["table"].slope_mA_per_MPa == pytest.approx(100.0 / 3)
