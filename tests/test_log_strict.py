@@ -56,8 +56,8 @@ def _traffic(channel: str, start_us: int) -> Iterator[str]:
             counter = counters.get(name, 0)
             counters[name] = next_counter(counter)
             signals = {"PlantPressures": {"MasterPressure": 5.0, "WheelPressure1": x},
-                       "EcuStatusA": {"PressureRef1": x},
-                       "BrakePressureDemand": {"PressureDemand1": x, "RigState": 1},
+                       "EcuStatusA": {"PressureRef1": x, "EcuState": 1},
+                       "BrakePressureDemand": {"PressureDemand1": x, "RigState": 1 if ms else 0},
                        "ValveCommandA": {"CoilCurrentCmd1": 100.0 * x}}.get(name, {})
             data = CODEC.encode(name, signals, counter).hex().upper()
             t = start_us + ms * 1000 + phase
@@ -65,9 +65,18 @@ def _traffic(channel: str, start_us: int) -> Iterator[str]:
         ms += 1
 
 
-def synthetic_lines(lines: int, channel: str = "vcan0", start_us: int = START_US) -> list[str]:
-    """``lines`` candump -L lines of plausible traffic (ramps 0..4 MPa every 4 s), as python-can writes."""
-    return list(itertools.islice(_traffic(channel, start_us), lines))
+def synthetic_lines(lines: int, channel: str = "vcan0", start_us: int = START_US, end: bool = True) -> list[str]:
+    """``lines`` candump -L lines of plausible traffic (ramps 0..4 MPa every 4 s), as python-can writes: a rig's
+    scenario (RigState wait in the first demand frame, then run), and if ``end`` its last demand frame the end
+    frame (RigState end), so that `hil check-log` sees a whole run."""
+    out = list(itertools.islice(_traffic(channel, start_us), lines))
+    tag = f" {CODEC.frame_id('BrakePressureDemand'):03X}#"
+    last = max((i for i, ln in enumerate(out) if tag in ln), default=None)
+    if end and last is not None and last > 0:
+        head, data = out[last].split("#")
+        counter = int(data.split()[0][-4], 16)  # hil.wire.e2e.counter_of: the high nibble of the second last byte
+        out[last] = f"{head}#{CODEC.encode('BrakePressureDemand', {'RigState': 2}, counter).hex().upper()} R\n"
+    return out
 
 
 def write_synthetic_log(path: Path, lines: int) -> Path:
@@ -347,7 +356,8 @@ def test_check_log_exit_codes_and_verdict(tmp_path: Path, capsys: pytest.Capture
     assert out["verdict"] == "problems" and [p["kind"] for p in out["problems"]] == ["out_of_order"]
     assert out["tracking"] is None and out["problems"][0]["line"] == 601
     assert "problem: " in captured.err and "out of time order" in captured.err
-    assert main(["check-log", str(_write(tmp_path / "two.log", sorted(lines[:50] + synthetic_lines(9, "vcan1"))))]) == 1
+    two = sorted(synthetic_lines(50) + synthetic_lines(9, "vcan1"))  # each a whole (short) run
+    assert main(["check-log", str(_write(tmp_path / "two.log", two))]) == 1
     assert [p["kind"] for p in json.loads(capsys.readouterr().out)["problems"]] == ["channels"]
     junk = _write(tmp_path / "junk.log", ["not a log\n"] * 3)
     assert main(["check-log", str(junk)]) == 2

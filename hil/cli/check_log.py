@@ -99,6 +99,10 @@ def cmd_check_log(args: argparse.Namespace) -> int:
         # e.g. a CAN FD log read with the classic DBC: its problems (listed) say why nothing decodes
         out["tracking"] = None
         problems.append(Problem("tracking", None, f"tracking not judged: {err}", 0))
+    if not log.out_of_order:  # what the log shows of the run: the scenario, its senders, the ECU, the timing
+        from hil.analysis.runlog import run_problems
+
+        problems += run_problems(log, codec, channels)
     if max_rmse is not None:  # the user's threshold: tracking judged against it, channel by channel
         out["max_rmse_MPa"] = max_rmse
         tracking = out["tracking"]

@@ -285,7 +285,12 @@ class PlantNode(Node):
             )
         self.ticks += 1
 
-    def _send_demand(self, t_s: float, k: int) -> None:
+    def send_end(self, t_s: float, k: int) -> None:
+        """The scenario's end frames (RigState end) at tick ``k``, alone: for a run that stops after its last
+        tick (lockstep), so that its log ends with the end frame as a real-time rig's does."""
+        self._send_demand(t_s, k, end=True)
+
+    def _send_demand(self, t_s: float, k: int, end: bool = False) -> None:
         """The sequencer's frames: the demand of scenario time at tick ``k`` and its rate (eq 27's look-ahead)."""
         if self.start_tick is None or k < self.start_tick:
             t_sc, state = 0.0, RIG_WAIT
@@ -293,7 +298,7 @@ class PlantNode(Node):
         else:
             t_sc = (k - self.start_tick) * self.tick_s
             state = RIG_RUN
-            if self.duration is not None and t_sc >= self.duration - 1e-9:
+            if end or self.duration is not None and t_sc >= self.duration - 1e-9:
                 state = RIG_END
                 self.finished = True
             t_next = t_sc + self.demand_period if state == RIG_RUN else t_sc
