@@ -225,8 +225,9 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                 node = PlantNode(nbus, codec, sc, start_tick=0)
                 print(f"rig (lockstep): scenario {sc.name!r}, {duration:g} s simulated; waits for `hil ecu "
                       f"--lockstep` on {spec.text()}", file=sys.stderr, flush=True)
-                plant_lockstep(link, lambda k, t: node.step(t), sched.ticks(sc.node_time(duration)), sched.every,
-                               wait_recorder=args.wait_recorder)
+                ticks = sched.ticks(sc.node_time(duration))
+                plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every, wait_recorder=args.wait_recorder,
+                               finish=lambda t: node.send_end(t, ticks))
                 count = {"ticks": node.ticks}
             else:
                 from hil.nodes import EcuNode

@@ -195,9 +195,11 @@ class LinkBus(can.BusABC):
 
 
 def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, every: int, *,
-                   hello_timeout: float | None = None, wait_recorder: bool = False) -> None:
+                   hello_timeout: float | None = None, wait_recorder: bool = False,
+                   finish: Callable[[float], None] | None = None) -> None:
     """The rig's side: ``step(k, t)`` runs plant tick ``k``; waits for the ECU (and with ``wait_recorder`` the
-    recorder) where the kernel says it must."""
+    recorder) where the kernel says it must. ``finish(t)`` runs after the last tick's step, before its END sync
+    (the rig's end frames, stamped with that tick, as :func:`hil.run.lockstep.run_lockstep` sends them)."""
     if ticks < 1:
         raise ConfigError(f"a lockstep run of {ticks} plant ticks: give a duration of at least one tick "
                           f"({link.tick * 1e3:g} ms)")
@@ -229,6 +231,8 @@ def plant_lockstep(link: Link, step: Callable[[int, float], None], ticks: int, e
                 link.pump(lambda j=j: link.recorded >= j,  # type: ignore[misc]
                           f"the recorder's acknowledgement of step {j} (LockstepRecorded)")
         step(k, t)
+        if k == ticks - 1 and finish is not None:
+            finish(t)
         link.send_sync(sync.TICK_ID, k, sync.END if k == ticks - 1 else 0)
 
 

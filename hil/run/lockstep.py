@@ -122,8 +122,9 @@ def run_lockstep(
         try:
             simulate(sched, ticks, before=events, ecu=stepper("ecu"), plant=stepper("plant"),
                      after=lambda k, t: recorder.drain())
-            if nodes["plant"] is not None:  # the scenario's end frame at the tick after the last, as a real-time
-                nodes["plant"].send_end(ticks * sched.tick, ticks)  # rig sends it: the log shows the run complete
+            if nodes["plant"] is not None:  # the scenario's end frames, with the last tick (a real-time rig sends
+                # them at the tick after): the log shows the run complete. Across processes the same (busstep)
+                nodes["plant"].send_end((ticks - 1) * sched.tick, ticks)
                 recorder.drain()
         except OSError as err:  # the log or faults.jsonl could not be written (a full disk): the run stops here
             write_error = err

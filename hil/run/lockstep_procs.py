@@ -89,7 +89,8 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
                 node = PlantNode(link.bus(), codec, sc, start_tick=0)
                 q.put(ChildMessage(Kind.READY, role, pid))
                 try:
-                    plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every, wait_recorder=True)
+                    plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every, wait_recorder=True,
+                                   finish=lambda t: node.send_end(t, ticks))
                 finally:
                     node.bus.shutdown()
                 count = {"ticks": node.ticks}
