@@ -56,7 +56,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         from hil.bus.local import dead_reason
 
         writer, keep = _open_log(out)
-        rec = RecorderNode(bus, writer)
+        gaps = _Gaps()
+        rec = RecorderNode(bus, writer, extra=(gaps,))
         print(f"recording {spec.text()} -> {out}; "
               + ("Ctrl-C to stop" if duration is None else f"for {duration:g} s (Ctrl-C stops it sooner)"),
               file=sys.stderr, flush=True)
@@ -90,10 +91,29 @@ def cmd_record(args: argparse.Namespace) -> int:
     link = getattr(bus, "link_stats", None)
     stats = link() if callable(link) else {}
     if stats.get("outages"):
-        print(f"the bus was lost {stats['outages']} time(s) for {stats.get('outage_s', 0):.3f} s in all: the log "
-              "has a hole there (frames sent meanwhile were not recorded)", file=sys.stderr)
+        # the link's own down time can be far shorter than the hole: a broker drops a recorder that stopped
+        # reading only after seconds, and the recorder then reconnects at once; the log's longest gap says more
+        hole = (f"; the log's longest gap is {gaps.longest:.3f} s, after the frame of {gaps.after:.6f}"
+                if gaps.longest > 0 else "")
+        print(f"the bus was lost {stats['outages']} time(s), the link down {stats.get('outage_s', 0):.3f} s in "
+              f"all{hole}: the log has a hole (frames sent meanwhile were not recorded)", file=sys.stderr)
         return 1
     return 0
+
+
+class _Gaps:
+    """The longest gap between the timestamps of consecutive recorded frames (a listener of the recorder)."""
+
+    def __init__(self) -> None:
+        self.last: float | None = None
+        self.longest = 0.0
+        self.after = 0.0  #: the timestamp of the frame the longest gap follows
+
+    def on_message_received(self, msg: Any) -> None:
+        t = msg.timestamp
+        if self.last is not None and t - self.last > self.longest:
+            self.longest, self.after = t - self.last, self.last
+        self.last = t
 
 
 def _record_lockstep(args: argparse.Namespace, spec: Any, out: Path) -> int:
@@ -153,16 +173,27 @@ def _open_log(out: Path) -> tuple[Any, int]:
     """The candump writer on ``out`` and a second descriptor of the same file, opened for reading and writing, kept
     to repair the log after the writer failed (the writer's own is write-only, and closed by then); -1 where the
     file cannot be opened so."""
+    import fcntl
+
     from hil.nodes.recorder import CandumpWriter
 
+    try:  # the writer's descriptor is write-only: this one can read the tail back, and holds the file's lock
+        keep = os.open(out, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+    except OSError:  # a write-only file or device: it cannot be repaired (nor locked), only written
+        keep = -1
+    if keep >= 0:
+        try:  # before the writer empties the file: a second recorder on it must not cut the first's log
+            fcntl.flock(keep, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(keep)
+            raise ConfigError(f"--out {out}: another recorder is writing this log now; give this one another "
+                              "file") from None
     try:
         writer = CandumpWriter(str(out), channel="vcan0")
     except OSError as err:
+        if keep >= 0:
+            os.close(keep)
         raise ConfigError(f"--out {out}: cannot write the log ({err.strerror or err}); choose another") from err
-    try:  # the writer's descriptor is write-only: this one can read the tail back
-        keep = os.open(out, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
-    except OSError:  # a write-only file or device: it cannot be repaired, only written
-        keep = -1
     return writer, keep
 
 

@@ -256,6 +256,10 @@ def ecu_lockstep(link: Link, step: Callable[[int, float], None], every: int, *,
         j += 1
 
 
+NO_SYNC_S = 5.0
+"""How long a lockstep recorder takes frames without any sync frame before it calls the bus a real-time one."""
+
+
 def record_lockstep(link: Link, write: Callable[[can.Message], None], every: int, *,
                     start_timeout: float | None = None, acknowledge: bool = True,
                     flush: Callable[[], None] | None = None) -> int:
@@ -297,9 +301,15 @@ def record_lockstep(link: Link, write: Callable[[can.Message], None], every: int
         if acknowledge:
             link.send_sync(sync.RECORDED_ID, 0, sync.HELLO)
         link.pump(begun, "", HELLO_EVERY_S, soft=True)
+    unsynced_since = time.monotonic()
     while True:
         if drain():
             return written
+        if not (link.hello or link.tick_done >= 0 or link.step_done >= 0):
+            if time.monotonic() - unsynced_since > NO_SYNC_S:  # frames, but nobody steps the run
+                raise BusError(f"lockstep: {written} frames came in {NO_SYNC_S:g} s but no lockstep sync frame: this "
+                               "bus runs in real time (a rig or ECU without --lockstep?); record it without "
+                               "--lockstep (the log so far has every frame at time 0)")
         msg = link.raw.recv(0.0)
         if msg is not None:
             link.take(msg)
