@@ -11,8 +11,8 @@ Fixtures:
   from any working directory;
 * ``hil_assert``: :class:`hil.analysis.candump.Assertions`, the assertions as methods, e.g.
   ``hil_assert.assert_cycle_time(log, "PlantPressures", 0.001)``;
-* ``hil_stack(controller="smc-lpd", scenario="tracking", duration=2.0, lockstep=True, faults=None) -> Log``:
-  run a whole stack (plant, ECU, recorder; in simulated time, or as real processes on the default bus with
+* ``hil_stack(controller="smc-lpd", scenario="tracking", duration=2.0, lockstep=True, faults=None) -> Log``
+  (``faults``: a :class:`hil.run.faults.FaultSchedule`, or a list of :class:`hil.run.faults.Fault`): run a whole stack (plant, ECU, recorder; in simulated time, or as real processes on the default bus with
   ``lockstep=False``) into the test's temporary folder and hand back its decoded log. The summary is
   on ``log.summary``. The fixture fails the test if any child process outlives it.
 """
@@ -69,6 +69,10 @@ def hil_stack(tmp_path: Path) -> Any:
               lockstep: bool = True, faults: Any = None) -> Log:
         nonlocal runs
         runs += 1
+        if isinstance(faults, (list, tuple)):  # Fault objects as they are written: a schedule of them
+            from hil.run.faults import FaultSchedule
+
+            faults = FaultSchedule.of(*faults)
         out = tmp_path / f"hil_stack_{runs}"
         summary = run(scenario(scenario_name), [controller], out, lockstep=lockstep, duration=duration,
                       progress=False, faults=faults)

@@ -23,3 +23,13 @@ def test_lockstep_ranking_matches_table2(hil_stack: Any, hil_assert: Any) -> Non
         log = hil_stack(c, duration=6.0)
         rmse[c] = sum(hil_assert.tracking_rmse(log, f"WheelPressure{ch}", f"PressureRef{ch}") for ch in (1, 2, 3))
     assert sorted(rmse, key=rmse.get) == ["smc-lpd", "smc", "pwm", "ol-lpd"], rmse
+
+
+def test_faults_as_a_list_of_faults(hil_stack: Any) -> None:
+    # a list of Fault was an AttributeError traceback ('list' object has no attribute 'validate')
+    from hil.run.faults import Fault
+
+    log = hil_stack("smc-lpd", duration=1.0, faults=[Fault("drop", at=0.8, message="PlantPressures", repeat=5,
+                                                           every=0.001)])
+    assert log.summary["controllers"]["smc-lpd"]["injections"]["records"] == 5
+    assert log.summary["faults"]["schedule"][0]["kind"] == "drop"
