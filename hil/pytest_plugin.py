@@ -12,7 +12,8 @@ Fixtures:
 * ``hil_assert``: :class:`hil.analysis.candump.Assertions`, the assertions as methods, e.g.
   ``hil_assert.assert_cycle_time(log, "PlantPressures", 0.001)``;
 * ``hil_stack(controller="smc-lpd", scenario="tracking", duration=2.0, lockstep=True, faults=None) -> Log``
-  (``faults``: a :class:`hil.run.faults.FaultSchedule`, or a list of :class:`hil.run.faults.Fault`): run a whole stack (plant, ECU, recorder; in simulated time, or as real processes on the default bus with
+  (``faults``: a :class:`hil.run.faults.FaultSchedule`, or a list of :class:`hil.run.faults.Fault`): run a
+  whole stack (plant, ECU, recorder; in simulated time, or as real processes on the default bus with
   ``lockstep=False``) into the test's temporary folder and hand back its decoded log. The summary is
   on ``log.summary``. The fixture fails the test if any child process outlives it.
 """
