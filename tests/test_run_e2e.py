@@ -213,12 +213,19 @@ def test_standalone_plant_and_ecu_on_a_local_bus(tmp_path: Path) -> None:
         ready = rec.stderr.readline()  # the recorder says it is on the bus before any rig is started
         assert ready.startswith("recording ") and "r.log" in ready, ready
         plant = subprocess.Popen([*base, "plant", *bus, "--duration", "2"], cwd=ROOT, env=env,
-                                 stdout=subprocess.PIPE, text=True)  # fmt: skip
-        ecu_cmd = [*base, "ecu", *bus, "--controller", "smc", "--duration", "2"]
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        # the ECU outlives the rig's run (0.3 s standstill + 2 s): a rig whose ECU left first reports command
+        # timeouts, a problem of its run (exit 1)
+        ecu_cmd = [*base, "ecu", *bus, "--controller", "smc", "--duration", "3"]
         ecu = subprocess.run(ecu_cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
-        out, _ = plant.communicate(timeout=60)
+        out, plant_err = plant.communicate(timeout=60)
         _, rec_err = rec.communicate(timeout=60)
-    assert plant.returncode == 0 and ecu.returncode == 0 and rec.returncode == 0, rec_err
+    # timing is not judged here (below): a node that says it missed deadlines (exit 1) for that alone ran
+    for proc, err in ((plant, plant_err), (ecu, ecu.stderr)):
+        problems = [ln for ln in err.splitlines() if ln.startswith("problem: ")]
+        timing = all(" deadlines, ran " in ln for ln in problems)
+        assert proc.returncode == 0 or (proc.returncode == 1 and problems and timing), err
+    assert rec.returncode == 0, rec_err
     assert "frames received" in rec_err
     stats = json.loads(out)
     # Timing is not judged here (FIFO off, the ECU starting up beside it): that the nodes ran and talked is.

@@ -115,21 +115,24 @@ def _separated(tmp: Path, first: str, ecu_cmd: list[str] | None = None) -> tuple
             time.sleep(0.2)
         rc = p.wait(timeout=1)
         plant_out = p.stdout.read() if p.stdout else ""
-        assert rc == 0, f"the rig did not complete its scenario: {parts.err('plant')}"
+        # exit 1 with problems the node's own report shows (judged in _clean_run: a stall of the machine, or not)
+        assert rc in (0, 1) and plant_out, f"the rig did not complete its scenario: {parts.err('plant')}"
         time.sleep(0.3)
         rc_e, ecu_out = parts.stop("ecu")
-        assert rc_e == 0, parts.err("ecu")
+        assert rc_e in (0, 1) and ecu_out, parts.err("ecu")
         rc_r, _ = parts.stop("recorder")
         assert rc_r == 0, parts.err("recorder")
         parts.stop("bus")
         assert "Traceback" not in parts.err("ecu") + parts.err("plant") + parts.err("recorder")
-        return log_path, json.loads(plant_out), json.loads(ecu_out)
+        plant, ecu = json.loads(plant_out), json.loads(ecu_out)
+        plant["rc"], plant["err"], ecu["rc"], ecu["err"] = rc, parts.err("plant"), rc_e, parts.err("ecu")
+        return log_path, plant, ecu
     finally:
         parts.close()
         assert marked_pids(parts.marker) == []
 
 
-def _stalled(log_path: Path, plant: dict) -> str | None:
+def _stalled(log_path: Path, plant: dict, ecu: dict | None = None) -> str | None:
     """Why the machine spoilt this attempt, by the run verdict's own limits, or None.
 
     A real-time run on a shared VM: a stall of a process longer than one ECU period (a gap in PlantPressures,
@@ -139,6 +142,12 @@ def _stalled(log_path: Path, plant: dict) -> str | None:
     over, ticks = int(plant.get("overruns", 0)), int(plant.get("ticks", 0))
     if over > MAX_OVERRUN_FRACTION * (ticks + over):
         return f"the plant missed {over} of {ticks + over} deadlines"
+    if ecu is not None:
+        e_over, e_ticks = int(ecu.get("overruns", 0)), int(ecu.get("ticks", 0))
+        if e_over > MAX_OVERRUN_FRACTION * (e_ticks + e_over):
+            return f"the ECU missed {e_over} of {e_ticks + e_over} deadlines"
+        if plant.get("safety", {}).get("timeouts") and e_over >= 3:  # three periods of commands: a timeout
+            return f"the ECU missed {e_over} deadlines and its commands timed out at the rig"
     log = load_log(log_path)
     window = scenario_window(log)
     ts = log.messages("PlantPressures")
@@ -157,8 +166,10 @@ def _clean_run(tmp: Path, first: str, ecu_cmd: list[str] | None = None) -> tuple
         folder = tmp / f"attempt{attempt}"
         folder.mkdir()
         log_path, plant, ecu = _separated(folder, first, ecu_cmd)
-        reason = _stalled(log_path, plant)
-        if reason is None:
+        reason = _stalled(log_path, plant, ecu)
+        if reason is None:  # not spoilt: then neither node may report a problem of its run
+            assert plant["rc"] == 0 and "problem:" not in plant["err"], plant["err"]
+            assert ecu["rc"] == 0 and "problem:" not in ecu["err"], ecu["err"]
             return log_path, plant, ecu
         why.append(reason)
         print(f"attempt {attempt + 1} spoilt by the machine: {reason}")

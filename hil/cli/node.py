@@ -184,6 +184,9 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
     print(json.dumps(stats, indent=2))
     if gone:
         raise BusError(gone[0])
+    problems = _own_problems(role, stats)
+    for p in problems:  # what the node's own report shows went wrong: said, not only left in the JSON
+        print(f"problem: {p}", file=sys.stderr)
     outages = int(stats.get("bus_link", {}).get("outages", 0) or 0)
     if outages:
         print(f"the bus was lost {outages} time(s) for {stats['bus_link'].get('outage_s', 0):.3f} s in all; "
@@ -193,7 +196,40 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
             f"stopped at scenario time {node.scenario_time():.3f} s of {duration:g} s"
         print(f"scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
         return 1
-    return 1 if outages else 0
+    return 1 if outages or problems else 0
+
+
+def _own_problems(role: str, stats: dict[str, Any]) -> list[str]:
+    """What a real-time node's own report shows of a run that went wrong, by ``hil run``'s limits
+    (:mod:`hil.run.verdict`): the rig's valves de-energised for command timeouts, frames received lost, repeated
+    or out of sequence (a second sender), deadlines missed; an ECU that never left init."""
+    from hil.run.verdict import BAD_E2E, MAX_OVERRUN_FRACTION
+
+    out = []
+    who = "rig" if role == "plant" else "ECU"
+    if role == "plant":
+        safety = stats.get("safety", {})
+        if safety.get("timeouts"):
+            out.append(f"the rig de-energised valves {safety['timeouts']} time(s) for a command timeout (no valid "
+                       f"ValveCommand within {safety.get('command_timeout_ms', 0):g} ms: the ECU stopped, or its "
+                       "frames were lost)")
+    elif stats.get("safety", {}).get("state") == 0:
+        errors = int(stats.get("node", {}).get("rx_decode_errors", 0) or 0)
+        why = (f"{errors} frames could not be decoded: is the rig's DBC this one (--dbc)?" if errors else
+               "no rig's valid PlantPressures and demand came")
+        out.append(f"the ECU never left init: {why}")
+    for message, block in (stats.get("e2e") or {}).items():
+        if role == "ecu" and message not in ("PlantPressures", "BrakePressureDemand", "BrakePressureDemandNext"):
+            continue  # an ECU that outlives the rig sees its status frames stop: that is no fault of the run
+        bad = {k: v for k, v in (block.get("counts") or {}).items() if k in BAD_E2E and v}
+        if bad:
+            shown = ", ".join(f"{k} {v}" for k, v in bad.items())
+            out.append(f"the {who} received {message} with {shown} (frames lost, or a second sender of them)")
+    over, ticks = int(stats.get("overruns", 0) or 0), int(stats.get("ticks", 0) or 0)
+    if over > MAX_OVERRUN_FRACTION * (ticks + over):
+        out.append(f"the {who} missed {over} of its {ticks + over} deadlines, ran {ticks} (limit "
+                   f"{MAX_OVERRUN_FRACTION:.1%})")
+    return out
 
 
 def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, sc: Any, duration: float | None,
