@@ -213,6 +213,10 @@ def _own_problems(role: str, stats: dict[str, Any]) -> list[str]:
             out.append(f"the rig de-energised valves {safety['timeouts']} time(s) for a command timeout (no valid "
                        f"ValveCommand within {safety.get('command_timeout_ms', 0):g} ms: the ECU stopped, or its "
                        "frames were lost)")
+        never = [str(ch + 1) for ch, off in enumerate(safety.get("timed_out", [])) if off]
+        if never and (stats.get("scenario") or {}).get("started"):
+            out.append(f"valve(s) {', '.join(never)} ended the run de-energised, without valid commands (an ECU "
+                       "that stopped, or one run with fewer --channels than the rig has)")
     elif stats.get("safety", {}).get("state") == 0:
         errors = int(stats.get("node", {}).get("rx_decode_errors", 0) or 0)
         why = (f"{errors} frames could not be decoded: is the rig's DBC this one (--dbc)?" if errors else

@@ -1,0 +1,51 @@
+"""What a standalone node's own report makes it say on exit (hil.cli.node._own_problems): a rig whose ECU died,
+a second ECU on the bus, an ECU on the wrong DBC, a loop that missed deadlines. All of these exited 0, the
+figures only in the JSON (hostile tester); the limits are hil run's (hil.run.verdict)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hil.cli.node import _own_problems
+
+
+def _plant(**extra: Any) -> dict[str, Any]:
+    base: dict[str, Any] = {"safety": {"timed_out": [False] * 3, "timeouts": 0, "command_timeout_ms": 30.0},
+                            "scenario": {"started": True}, "e2e": {"ValveCommandA": {"counts": {"OK": 600}}},
+                            "overruns": 0, "ticks": 6300}
+    base.update(extra)
+    return base
+
+
+def test_a_clean_rig_and_ecu_say_nothing() -> None:
+    assert _own_problems("plant", _plant()) == []
+    assert _own_problems("ecu", {"safety": {"state": 2}, "node": {}, "overruns": 3, "ticks": 900,
+                                 "e2e": {"PlantPressures": {"counts": {"OK": 6300, "NONEWDATA": 40}}}}) == []
+
+
+def test_the_rig_s_problems() -> None:
+    died = _own_problems("plant", _plant(safety={"timed_out": [True] * 3, "timeouts": 3, "command_timeout_ms": 30.0}))
+    assert died[0].startswith("the rig de-energised valves 3 time(s) for a command timeout (no valid ValveCommand "
+                              "within 30 ms") and died[1].startswith("valve(s) 1, 2, 3 ended the run de-energised")
+    fewer = _own_problems("plant", _plant(safety={"timed_out": [False, False, True], "timeouts": 0}))
+    assert fewer == ["valve(s) 3 ended the run de-energised, without valid commands (an ECU that stopped, or one "
+                     "run with fewer --channels than the rig has)"]
+    two = _own_problems("plant", _plant(e2e={"ValveCommandA": {"counts": {"OK": 10, "WRONGSEQUENCE": 1911}}}))
+    assert two == ["the rig received ValveCommandA with WRONGSEQUENCE 1911 (frames lost, or a second sender of them)"]
+    # 0.5 % of the deadlines: 31 of 6331 is within, 32 of 6332 is not
+    assert _own_problems("plant", _plant(overruns=31, ticks=6300)) == []
+    assert _own_problems("plant", _plant(overruns=32, ticks=6300)) == [
+        "the rig missed 32 of its 6332 deadlines, ran 6300 (limit 0.5%)"]
+
+
+def test_the_ecu_s_problems() -> None:
+    wrong_dbc = {"safety": {"state": 0}, "node": {"rx_decode_errors": 3290}, "e2e": {}, "overruns": 0, "ticks": 600}
+    assert _own_problems("ecu", wrong_dbc) == [
+        "the ECU never left init: 3290 frames could not be decoded: is the rig's DBC this one (--dbc)?"]
+    alone = {"safety": {"state": 0}, "node": {}, "e2e": {}, "overruns": 0, "ticks": 300}
+    assert _own_problems("ecu", alone) == ["the ECU never left init: no rig's valid PlantPressures and demand came"]
+    second_rig = {"safety": {"state": 2}, "node": {}, "overruns": 0, "ticks": 900,
+                  "e2e": {"PlantPressures": {"counts": {"OK": 100, "REPEATED": 7}},
+                          "PlantStatusA": {"counts": {"WRONGSEQUENCE": 3}}}}  # status frames: not judged
+    assert _own_problems("ecu", second_rig) == [
+        "the ECU received PlantPressures with REPEATED 7 (frames lost, or a second sender of them)"]
