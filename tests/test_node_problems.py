@@ -28,8 +28,8 @@ def test_the_rig_s_problems() -> None:
     assert died[0].startswith("the rig de-energised valves 3 time(s) for a command timeout (no valid ValveCommand "
                               "within 30 ms") and died[1].startswith("valve(s) 1, 2, 3 ended the run de-energised")
     fewer = _own_problems("plant", _plant(safety={"timed_out": [False, False, True], "timeouts": 0}))
-    assert fewer == ["valve(s) 3 ended the run de-energised, without valid commands (an ECU that stopped, or one "
-                     "run with fewer --channels than the rig has)"]
+    assert fewer == ["valve(s) 3 ended the run de-energised, without valid commands (no ECU ran, the ECU stopped, "
+                     "or it runs fewer --channels than the rig has)"]
     two = _own_problems("plant", _plant(e2e={"ValveCommandA": {"counts": {"OK": 10, "WRONGSEQUENCE": 1911}}}))
     assert two == ["the rig received ValveCommandA with WRONGSEQUENCE 1911 (frames lost, or a second sender of them)"]
     # 0.5 % of the deadlines: 31 of 6331 is within, 32 of 6332 is not

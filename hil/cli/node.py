@@ -194,7 +194,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
     if role == "plant" and not node.finished:
         why = "it never started (no valid EcuStatusA seen)" if node.start_tick is None else \
             f"stopped at scenario time {node.scenario_time():.3f} s of {duration:g} s"
-        print(f"scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
+        print(f"problem: scenario {sc.name!r} did not complete: {why}", file=sys.stderr)
         return 1
     return 1 if outages or problems else 0
 
@@ -215,8 +215,8 @@ def _own_problems(role: str, stats: dict[str, Any]) -> list[str]:
                        "frames were lost)")
         never = [str(ch + 1) for ch, off in enumerate(safety.get("timed_out", [])) if off]
         if never and (stats.get("scenario") or {}).get("started"):
-            out.append(f"valve(s) {', '.join(never)} ended the run de-energised, without valid commands (an ECU "
-                       "that stopped, or one run with fewer --channels than the rig has)")
+            out.append(f"valve(s) {', '.join(never)} ended the run de-energised, without valid commands (no ECU "
+                       "ran, the ECU stopped, or it runs fewer --channels than the rig has)")
     elif stats.get("safety", {}).get("state") == 0:
         errors = int(stats.get("node", {}).get("rx_decode_errors", 0) or 0)
         why = (f"{errors} frames could not be decoded: is the rig's DBC this one (--dbc)?" if errors else
