@@ -44,8 +44,19 @@ def test_the_ecu_s_problems() -> None:
         "the ECU never left init: 3290 frames could not be decoded: is the rig's DBC this one (--dbc)?"]
     alone = {"safety": {"state": 0}, "node": {}, "e2e": {}, "overruns": 0, "ticks": 300}
     assert _own_problems("ecu", alone) == ["the ECU never left init: no rig's valid PlantPressures and demand came"]
+    # an ECU that served one rig after another sees the new rig's counters start again: not judged here (the log
+    # is: hil check-log), nor is a rig that stops before the ECU does
     second_rig = {"safety": {"state": 2}, "node": {}, "overruns": 0, "ticks": 900,
-                  "e2e": {"PlantPressures": {"counts": {"OK": 100, "REPEATED": 7}},
-                          "PlantStatusA": {"counts": {"WRONGSEQUENCE": 3}}}}  # status frames: not judged
-    assert _own_problems("ecu", second_rig) == [
-        "the ECU received PlantPressures with REPEATED 7 (frames lost, or a second sender of them)"]
+                  "e2e": {"PlantPressures": {"counts": {"OK": 100, "WRONGSEQUENCE": 1}},
+                          "BrakePressureDemand": {"counts": {"OK": 60, "REPEATED": 1}}}}
+    assert _own_problems("ecu", second_rig) == []
+    assert _own_problems("ecu", {**second_rig, "overruns": 10}) == [
+        "the ECU missed 10 of its 910 deadlines, ran 900 (limit 0.5%)"]
+
+
+def test_a_rig_without_demand_leaves_its_valves_to_the_calibrator() -> None:
+    # the calibration rig: `hil calibrate` leaves once it has its table, and the rig runs on (exit 0 again)
+    left = _plant(safety={"timed_out": [True] * 2, "timeouts": 2, "command_timeout_ms": 30.0},
+                  scenario={"started": True, "demand_used": False})
+    assert _own_problems("plant", left) == []
+    assert len(_own_problems("plant", {**left, "scenario": {"started": True, "demand_used": True}})) == 2

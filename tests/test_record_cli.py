@@ -92,3 +92,32 @@ def test_the_longest_gap_of_the_recorded_frames() -> None:
     for t in (10.0, 10.001, 10.002, 14.09, 14.091, 14.5):
         g.on_message_received(can.Message(timestamp=t))
     assert g.longest == pytest.approx(4.088) and g.after == 10.002
+
+
+def test_only_a_regular_log_file_is_locked(tmp_path: Path) -> None:
+    # a FIFO opened read-write would not wait for its reader (frames lost into the pipe, exit 0: review), and a
+    # lock on a device (/dev/null) would refuse every second user of it
+    from hil.cli.record import _open_log
+    from hil.errors import ConfigError
+
+    fifo = tmp_path / "f.fifo"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    writer, keep = _open_log(fifo)  # waits for the reader, as the writer's own open always did
+    assert keep == -1
+    writer.stop()
+    reader.join(5)
+    nulls = [_open_log(Path(os.devnull)) for _ in range(2)]  # two writers of the null device, at once
+    assert [k for _, k in nulls] == [-1, -1]
+    for w, _ in nulls:
+        w.stop()
+    first = _open_log(tmp_path / "run.log")
+    with pytest.raises(ConfigError, match="another recorder is writing this log now"):
+        _open_log(tmp_path / "run.log")
+    first[0].stop()
+    os.close(first[1])
+    second = _open_log(tmp_path / "run.log")  # the first has let go
+    second[0].stop()
+    os.close(second[1])

@@ -107,3 +107,64 @@ def test_an_ecu_in_its_safe_state_and_a_sensor_gap_are_problems(tmp_path: Path,
     assert rc == 1 and "ecu_state" in kinds and "gap" in kinds, problems
     safe = next(p["message"] for p in problems if p["kind"] == "ecu_state")
     assert safe.startswith("the ECU was in state safe for ") and "EcuFaults 0x" in safe, safe
+
+
+def test_a_rig_without_a_standstill_is_ok_from_its_first_frame(tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    # the calibration scenario (standstill_s 0): its first demand frame already says run, the ECU is in init for
+    # its first periods and the valves wait for their first command; none of that is a late recorder (review)
+    run_lockstep(scenario("calibration"), "smc-lpd", tmp_path, duration=1.0)
+    lines = (tmp_path / "candump.log").read_text().splitlines(keepends=True)
+    assert _check(tmp_path, capsys, lines, "cal.log") == (0, [])
+    rc, problems = _check(tmp_path, capsys, lines[len(lines) // 3:], "late.log")  # this one is late
+    assert rc == 1 and "the log begins inside the rig's scenario" in problems[0]["message"], problems
+
+
+def test_a_rig_restarted_mid_run_runs_twice(clean: list[str], tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    # killed mid-scenario and started again: RigState goes back from run to wait
+    part = clean[: len(clean) // 2]
+    offset = _t(part[-1]) + 0.2
+    again = [f"({_t(ln) + offset:.6f}) {ln.split(' ', 1)[1]}" for ln in clean]
+    rc, problems = _check(tmp_path, capsys, part + again)
+    assert rc == 1 and any("runs 2 times in the log" in p["message"] for p in problems), problems
+
+
+def test_a_valve_the_ecu_never_controls_is_named(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # a 4-channel rig and an ECU run with --channels 3: channel 4 is commanded Off all run, so it never times out
+    # (made here by setting Deenergised4 in the rig's frames, their E2E kept valid)
+    run_lockstep(scenario("tracking-4ch"), "smc-lpd", tmp_path, duration=1.0)
+    fid = CODEC.frame_id("PlantStatusB")
+    out = []
+    for ln in (tmp_path / "candump.log").read_text().splitlines(keepends=True):
+        head, _, rest = ln.partition("#")
+        if head.endswith(f" {fid:03X}"):
+            data = bytes.fromhex(rest.split()[0])
+            _, values = CODEC.decode(fid, data)
+            values = {k: v for k, v in values.items() if k not in ("AliveCounter", "Crc")}
+            values["Deenergised4"] = 1
+            counter = data[-2] >> 4
+            ln = f"{head}#{CODEC.encode('PlantStatusB', values, counter).hex().upper()} R\n"
+        out.append(ln)
+    rc, problems = _check(tmp_path, capsys, out)
+    assert rc == 1 and _kinds(problems) == ["deenergised"], problems
+    assert problems[0]["message"].startswith("valve 4 was de-energised all through the scenario while its demand")
+
+
+@pytest.mark.realtime
+def test_a_real_time_run_ends_its_log_with_the_end_frame(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # the plant process of `hil run` never sent it: check-log called every clean real-time run cut short
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    res = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--duration", "0.5", "--no-progress", "--out",
+                          str(tmp_path / "rt")], cwd=root, capture_output=True, text=True, timeout=120)
+    assert res.returncode in (0, 1), res.stdout + res.stderr  # (degraded: this VM's timing, judged elsewhere)
+    lines = (tmp_path / "rt" / "candump.log").read_text().splitlines(keepends=True)
+    demand_id = f" {CODEC.frame_id('BrakePressureDemand'):03X}#"
+    last = [ln for ln in lines if demand_id in ln][-1]
+    _, values = CODEC.decode(CODEC.frame_id("BrakePressureDemand"), bytes.fromhex(last.split("#")[1].split()[0]))
+    assert values["RigState"] == 2
+    _, problems = _check(tmp_path, capsys, lines)
+    assert "scenario" not in _kinds(problems) and "stream" not in _kinds(problems), problems

@@ -170,7 +170,7 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
         if role == "plant":
             t_sc = node.scenario_time()
             stats["scenario"] = {"name": sc.name, "source": sc.source, "duration_s": duration,
-                                 "started": node.start_tick is not None,
+                                 "started": node.start_tick is not None, "demand_used": max(sc.demand.values) > 0,
                                  "scenario_time_s": None if t_sc is None else round(t_sc, 6),
                                  "completed": bool(node.finished), "interrupted": interrupted}
         else:
@@ -200,14 +200,17 @@ def _run_node(role: str, args: argparse.Namespace) -> int:
 
 
 def _own_problems(role: str, stats: dict[str, Any]) -> list[str]:
-    """What a real-time node's own report shows of a run that went wrong, by ``hil run``'s limits
-    (:mod:`hil.run.verdict`): the rig's valves de-energised for command timeouts, frames received lost, repeated
-    or out of sequence (a second sender), deadlines missed; an ECU that never left init."""
+    """What a node's own report shows of a run that went wrong, by ``hil run``'s limits (:mod:`hil.run.verdict`):
+    the rig's valves de-energised for command timeouts (in a scenario with a demand), ECU frames the rig received
+    lost, repeated or out of sequence (a second ECU), more than 0.5 % of a loop's deadlines missed (the limit
+    ``hil run`` applies to the plant's); an ECU that never left init."""
     from hil.run.verdict import BAD_E2E, MAX_OVERRUN_FRACTION
 
     out = []
     who = "rig" if role == "plant" else "ECU"
-    if role == "plant":
+    if role == "plant" and (stats.get("scenario") or {}).get("demand_used", True):
+        # (a scenario without demand, the calibration rig's, has nothing to control: its calibrator leaves when
+        # done, and the valves it leaves de-energised are no fault of the run)
         safety = stats.get("safety", {})
         if safety.get("timeouts"):
             out.append(f"the rig de-energised valves {safety['timeouts']} time(s) for a command timeout (no valid "
@@ -222,9 +225,9 @@ def _own_problems(role: str, stats: dict[str, Any]) -> list[str]:
         why = (f"{errors} frames could not be decoded: is the rig's DBC this one (--dbc)?" if errors else
                "no rig's valid PlantPressures and demand came")
         out.append(f"the ECU never left init: {why}")
-    for message, block in (stats.get("e2e") or {}).items():
-        if role == "ecu" and message not in ("PlantPressures", "BrakePressureDemand", "BrakePressureDemandNext"):
-            continue  # an ECU that outlives the rig sees its status frames stop: that is no fault of the run
+    for message, block in (stats.get("e2e") or {}).items() if role == "plant" else ():
+        # (the ECU's are not judged: an ECU serving one rig after another sees each new rig's counters start
+        # again, which its receivers count as a sequence error; the log, judged by `hil check-log`, tells)
         bad = {k: v for k, v in (block.get("counts") or {}).items() if k in BAD_E2E and v}
         if bad:
             shown = ", ".join(f"{k} {v}" for k, v in bad.items())
@@ -267,7 +270,7 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
                       f"--lockstep` on {spec.text()}", file=sys.stderr, flush=True)
                 ticks = sched.ticks(sc.node_time(duration))
                 plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every, wait_recorder=args.wait_recorder,
-                               finish=lambda t: node.send_end(t, ticks))
+                               finish=node.send_end)
                 count = {"ticks": node.ticks}
             else:
                 from hil.nodes import EcuNode
@@ -286,7 +289,12 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
             nbus.shutdown()
     stats: dict[str, Any] = {"mode": "lockstep", **count, "node": dict(node.stats), "e2e": node.e2e_summary(),
                              "safety": node.safety(), "link": link.report()}
+    if role == "plant":
+        stats["scenario"] = {"name": sc.name, "started": True, "demand_used": max(sc.demand.values) > 0}
     print(json.dumps(stats, indent=2))
+    problems = _own_problems(role, stats)  # as a real-time node's (no deadlines: lockstep has none)
+    for p in problems:
+        print(f"problem: {p}", file=sys.stderr)
     if link.sync_gaps:
         print(f"{link.sync_gaps} lockstep sync frame(s) were lost on the bus (or this {role} joined late)",
               file=sys.stderr)
@@ -295,7 +303,7 @@ def _lockstep_node(role: str, args: argparse.Namespace, spec: Any, codec: Any, s
         print("the ECU never received a valid PlantPressures frame: is the rig's DBC this one (--dbc)?",
               file=sys.stderr)
         return 1
-    return 0
+    return 1 if problems else 0
 
 
 @term_as_interrupt

@@ -174,20 +174,31 @@ def _open_log(out: Path) -> tuple[Any, int]:
     to repair the log after the writer failed (the writer's own is write-only, and closed by then); -1 where the
     file cannot be opened so."""
     import fcntl
+    import stat
 
     from hil.nodes.recorder import CandumpWriter
 
-    try:  # the writer's descriptor is write-only: this one can read the tail back, and holds the file's lock
-        keep = os.open(out, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
-    except OSError:  # a write-only file or device: it cannot be repaired (nor locked), only written
-        keep = -1
+    try:
+        regular = stat.S_ISREG(os.stat(out).st_mode)
+    except FileNotFoundError:
+        regular = True  # a new file
+    except OSError:
+        regular = False  # the writer's open below says what is wrong
+    keep = -1
+    if regular:  # (a FIFO or a device is written only: opened read-write it would not wait for its reader)
+        try:  # the writer's descriptor is write-only: this one can read the tail back, and holds the file's lock
+            keep = os.open(out, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o666)
+        except OSError:  # a write-only file: it cannot be repaired (nor locked), only written
+            keep = -1
     if keep >= 0:
         try:  # before the writer empties the file: a second recorder on it must not cut the first's log
             fcntl.flock(keep, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             os.close(keep)
             raise ConfigError(f"--out {out}: another recorder is writing this log now; give this one another "
                               "file") from None
+        except OSError:  # no locks on this file system (ENOLCK): recorded unlocked
+            pass
     try:
         writer = CandumpWriter(str(out), channel="vcan0")
     except OSError as err:

@@ -285,12 +285,20 @@ class PlantNode(Node):
             )
         self.ticks += 1
 
-    def send_end(self, t_s: float, k: int) -> None:
-        """The scenario's end frames (RigState end) at tick ``k``, alone: for a run that stops after its last
-        tick (lockstep), so that its log ends with the end frame as a real-time rig's does."""
-        self._send_demand(t_s, k, end=True)
+    def send_end(self, t_s: float) -> None:
+        """The scenario's end frames (RigState end), alone, stamped ``t_s``: for a run that stops after its last
+        tick (lockstep), so that its log ends with the end frame as a real-time rig's does. They carry the demand
+        last sent (now and ahead alike), so that every sample keeps the demand it is judged against."""
+        held = self._held_demand if self._held_demand is not None else self._demand_value(0.0)
+        self.rig_state = RIG_END
+        self.finished = True
+        dem: dict[str, float] = {name: (held if ch < self.n else 0.0) for ch, name in enumerate(self._demand_names)}
+        dem["RigState"] = RIG_END
+        self.send("BrakePressureDemand", dem, t_s)
+        self.send("BrakePressureDemandNext",
+                  {name: (held if ch < self.n else 0.0) for ch, name in enumerate(self._next_names)}, t_s)
 
-    def _send_demand(self, t_s: float, k: int, end: bool = False) -> None:
+    def _send_demand(self, t_s: float, k: int) -> None:
         """The sequencer's frames: the demand of scenario time at tick ``k`` and its rate (eq 27's look-ahead)."""
         if self.start_tick is None or k < self.start_tick:
             t_sc, state = 0.0, RIG_WAIT
@@ -298,7 +306,7 @@ class PlantNode(Node):
         else:
             t_sc = (k - self.start_tick) * self.tick_s
             state = RIG_RUN
-            if end or self.duration is not None and t_sc >= self.duration - 1e-9:
+            if self.duration is not None and t_sc >= self.duration - 1e-9:
                 state = RIG_END
                 self.finished = True
             t_next = t_sc + self.demand_period if state == RIG_RUN else t_sc

@@ -258,6 +258,8 @@ def ecu_lockstep(link: Link, step: Callable[[int, float], None], every: int, *,
 
 NO_SYNC_S = 5.0
 """How long a lockstep recorder takes frames without any sync frame before it calls the bus a real-time one."""
+NO_SYNC_FRAMES = 100
+"""... and how many it must have taken by then (a real-time rig sends over a thousand a second)."""
 
 
 def record_lockstep(link: Link, write: Callable[[can.Message], None], every: int, *,
@@ -306,7 +308,8 @@ def record_lockstep(link: Link, write: Callable[[can.Message], None], every: int
         if drain():
             return written
         if not (link.hello or link.tick_done >= 0 or link.step_done >= 0):
-            if time.monotonic() - unsynced_since > NO_SYNC_S:  # frames, but nobody steps the run
+            # frames keep coming, but nobody steps the run (a stray frame or two before the rig starts is none)
+            if written >= NO_SYNC_FRAMES and time.monotonic() - unsynced_since > NO_SYNC_S:
                 raise BusError(f"lockstep: {written} frames came in {NO_SYNC_S:g} s but no lockstep sync frame: this "
                                "bus runs in real time (a rig or ECU without --lockstep?); record it without "
                                "--lockstep (the log so far has every frame at time 0)")

@@ -127,6 +127,8 @@ def node_main(
                     # the ECU takes its frames as they come between steps (EcuNode.prefetch)
                     idle=(lambda t, wait: node.prefetch(t + offset, wait)) if role == "ecu" else None,
                 )
+                if role == "plant" and ticks > 0 and not stop.is_set():  # the scenario ran out: its end frames,
+                    node.send_end(offset + (ticks - 1) * period)  # so that the log shows the run complete
             finally:
                 inj.close()
                 if fbus is not None:

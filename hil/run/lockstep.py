@@ -124,7 +124,7 @@ def run_lockstep(
                      after=lambda k, t: recorder.drain())
             if nodes["plant"] is not None:  # the scenario's end frames, with the last tick (a real-time rig sends
                 # them at the tick after): the log shows the run complete. Across processes the same (busstep)
-                nodes["plant"].send_end((ticks - 1) * sched.tick, ticks)
+                nodes["plant"].send_end((ticks - 1) * sched.tick)
                 recorder.drain()
         except OSError as err:  # the log or faults.jsonl could not be written (a full disk): the run stops here
             write_error = err

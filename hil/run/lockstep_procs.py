@@ -90,7 +90,7 @@ def lockstep_child(role: str, bus_kw: dict[str, Any], sc: Scenario, controller: 
                 q.put(ChildMessage(Kind.READY, role, pid))
                 try:
                     plant_lockstep(link, lambda k, t: node.step(t), ticks, sched.every, wait_recorder=True,
-                                   finish=lambda t: node.send_end(t, ticks))
+                                   finish=node.send_end)
                 finally:
                     node.bus.shutdown()
                 count = {"ticks": node.ticks}
