@@ -317,7 +317,8 @@ def test_a_receive_queue_overrun_is_counted_not_silent(tmp_path: Path) -> None:
     assert int(m.group(1)) > 0 and written + int(m.group(1)) == n, (written, m.group(1))
 
 
-def _gateway_run(tmp: Path, duration: str, during: object = None, ecu_rc: int = 0) -> tuple[Path, dict[str, object]]:
+def _gateway_run(tmp: Path, duration: str, during: object = None, ecu_rc: int = 0, plant_rc: int = 0
+                 ) -> tuple[Path, dict[str, object]]:
     """A lockstep run with the rig on vcan0 and the ECU on vcan1; the recorder on ``vcan0`` (the rig's side)."""
     log = tmp / "rig_side.log"
     before = receivers("vcan0")
@@ -335,8 +336,8 @@ def _gateway_run(tmp: Path, duration: str, during: object = None, ecu_rc: int = 
     finally:
         for p in (plant, ecu, rec):
             p.kill()
-    assert plant.returncode == 0 and ecu.returncode == ecu_rc and rec.returncode == 0, (p_err, e_err, r_err)
-    return log, {"plant": json.loads(p_out), "ecu": json.loads(e_out), "ecu_stderr": e_err}
+    assert plant.returncode == plant_rc and ecu.returncode == ecu_rc and rec.returncode == 0, (p_err, e_err, r_err)
+    return log, {"plant": json.loads(p_out), "ecu": json.loads(e_out), "ecu_stderr": e_err, "plant_stderr": p_err}
 
 
 def test_payload_bits_flipped_by_the_kernel_gateway_fail_the_crc_one_for_one(tmp_path: Path,
@@ -380,7 +381,9 @@ def test_a_route_removed_from_the_gateway_is_command_loss_and_de_energises_in_ti
             time.sleep(0.02)
         cangw("-D", "-s", "vcan1", "-d", "vcan0", "-e", "-f", "200:7FF")
 
-    log_path, reports = _gateway_run(tmp_path, "3", remove_after_a_while)
+    # 1: the rig says its valves were de-energised for a command timeout (what the route's removal is for)
+    log_path, reports = _gateway_run(tmp_path, "3", remove_after_a_while, plant_rc=1)
+    assert "problem: the rig de-energised valves " in str(reports["plant_stderr"])
     log = load_log(log_path)
     cmd_t = log.messages("ValveCommandA")
     assert 100 <= len(cmd_t) < 290, len(cmd_t)
