@@ -305,12 +305,14 @@ def test_compose_local_profile(tmp_path: Path) -> None:
         log_path = runs / "candump.log"
         assert log_path.is_file() and log_path.stat().st_size > 0, f"no candump log in {runs}:\n{_tail(up_text)}"
         res = _run([sys.executable, "-m", "hil.cli", "check-log", str(log_path)], timeout=300, cwd=ROOT)
-        # clean (exit 0), or exit 1 for gaps alone: containers here get no SCHED_FIFO, and a stalled plant loop
-        # leaves a gap the alive counter cannot count; anything else (lost frames, CRC failures, cut lines) fails
+        # clean (exit 0), or exit 1 for timing alone: containers here get no SCHED_FIFO, and a stalled plant loop
+        # leaves a gap (and `hil run`'s 2 % rate and 98 % frame limits, which check-log applies in the scenario,
+        # are often missed there; this test judges the rates itself below, within RATE_TOL); anything else (lost
+        # frames, CRC failures, cut lines, a scenario not whole, a sender that stopped, the ECU not running) fails
         assert res.returncode in (0, 1), f"hil check-log failed: {_tail(res.stdout + res.stderr)}"
         check = json.loads(res.stdout)
         kinds = {p["kind"] for p in check.get("problems", [])}
-        assert kinds <= {"gap"}, f"hil check-log found problems: {check.get('problems')}"
+        assert kinds <= {"gap", "rate", "frames"}, f"hil check-log found problems: {check.get('problems')}"
         context = f"check-log: {json.dumps(check)}\n--- compose up:\n{_tail(up_text, 40)}"
 
         tracking = check.get("tracking")
