@@ -80,3 +80,13 @@ class FakeBus(can.BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return (self.incoming.pop(0) if self.incoming else None), False
+
+
+def ended_well_but_for_timing(returncode: int | None, stderr: str) -> bool:
+    """A standalone node's exit: 0, or 1 with only missed deadlines among its `problem:` lines. A node exits 1 for
+    those (`hil run`'s limit); on this shared VM they are the machine's, and a test that judges the node's
+    behaviour, not its timing, takes them as a clean end (timing has benchmarks of its own)."""
+    if returncode == 0:
+        return True
+    problems = [ln for ln in stderr.splitlines() if ln.startswith("problem: ")]
+    return returncode == 1 and bool(problems) and all(" deadlines, ran " in ln for ln in problems)

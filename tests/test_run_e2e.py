@@ -16,7 +16,7 @@ import can
 import cantools
 import numpy as np
 import pytest
-from support import interrupt_when, marked_pids, start_run
+from support import ended_well_but_for_timing, interrupt_when, marked_pids, start_run
 
 from hil.wire.codec import default_dbc_path
 
@@ -222,12 +222,11 @@ def test_standalone_plant_and_ecu_on_a_local_bus(tmp_path: Path) -> None:
         _, rec_err = rec.communicate(timeout=60)
     # timing is not judged here (below): a node that says it missed deadlines (exit 1) for that alone ran
     for proc, err in ((plant, plant_err), (ecu, ecu.stderr)):
-        problems = [ln for ln in err.splitlines() if ln.startswith("problem: ")]
-        timing = all(" deadlines, ran " in ln for ln in problems)
-        assert proc.returncode == 0 or (proc.returncode == 1 and problems and timing), err
+        assert ended_well_but_for_timing(proc.returncode, err), err
     assert rec.returncode == 0, rec_err
     assert "frames received" in rec_err
     stats = json.loads(out)
+    assert stats["scenario"]["completed"] and "bus was lost" not in plant_err, plant_err  # it ran its scenario out
     # Timing is not judged here (FIFO off, the ECU starting up beside it): that the nodes ran and talked is.
     # (a loaded 2-core VM without FIFO can lose a third of the ticks to overruns; they are counted, not judged)
     assert stats["ticks"] >= 1000 and stats["fifo"] is False and stats["node"]["rx_used"] > 100
