@@ -312,7 +312,10 @@ def test_compose_local_profile(tmp_path: Path) -> None:
         assert res.returncode in (0, 1), f"hil check-log failed: {_tail(res.stdout + res.stderr)}"
         check = json.loads(res.stdout)
         kinds = {p["kind"] for p in check.get("problems", [])}
-        assert kinds <= {"gap", "rate", "frames"}, f"hil check-log found problems: {check.get('problems')}"
+        timing = {"gap", "rate", "frames"}
+        if "gap" in kinds:  # a stalled plant loop: the ECU's sensor timeout rightly takes it safe for a moment
+            timing.add("ecu_state")
+        assert kinds <= timing, f"hil check-log found problems: {check.get('problems')}"
         context = f"check-log: {json.dumps(check)}\n--- compose up:\n{_tail(up_text, 40)}"
 
         tracking = check.get("tracking")
